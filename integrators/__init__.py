@@ -1,0 +1,1 @@
+"""ponymitsuba.integrators"""

@@ -1,0 +1,4 @@
+"""Skeleton heuristic, Euler rotations, skinning weights, LBS posing, rig refinement.
+
+Pure torch / numpy; knows nothing of Mitsuba.
+"""
