@@ -1,0 +1,1 @@
+"""File formats: images (sRGB PNG, linear EXR)."""
