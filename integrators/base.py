@@ -94,14 +94,11 @@ class SilhouetteAwareIntegrator(PSIntegrator):
         pi_fg.shape = ss.shape
         dummy_ray = mi.Ray3f(ss.p - ss.d, ss.d)
         si_fg = pi_fg.compute_surface_interaction(dummy_ray, mi.RayFlags.All, active)
-        # Smooth normals at a silhouette can face away from the camera; clamp
-        # them to the visible side as Mitsuba's direct_projective does.
-        cos_view = dr.dot(si_fg.sh_frame.n, ss.d)
-        eps = dr.epsilon(cos_view) * 100
-        wrong_side = active & (cos_view > -eps)
-        fixed_n = dr.normalize(si_fg.sh_frame.n - (cos_view + eps) * ss.d)
-        si_fg.sh_frame[wrong_side] = mi.Frame3f(fixed_n)
-        si_fg.wi = si_fg.to_local(-ss.d)
+        # No shading-normal surgery here (Mitsuba's direct_projective turns
+        # normals that face away back towards the camera): `shade` is a
+        # closed form of the interpolated normal that the primal render uses
+        # unchanged right up to the silhouette, so the foreground value must
+        # use it unchanged too, or the two disagree (a 5-9% gradient bias).
         colour_fg = self.shade(scene, si_fg, active)
 
         colour = colour_fg - colour_bg

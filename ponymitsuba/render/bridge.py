@@ -1,0 +1,263 @@
+"""`render`: torch in, torch out, Mitsuba in between, gradients for everything.
+
+Gradients flow to vertices, camera pose, light and albedo. Mitsuba sees the
+object in camera space with a fixed sensor: the world-to-camera transform is
+applied in torch, so camera gradients are plain autograd.
+
+Every frame of a batch gets its own gradient: Mitsuba's backward pass uses
+the scene as it is when backward runs (pitfall 1 of the findings note), so
+each frame of a batch has its own cached scene; a `torch.autograd.Function`
+renders frame b into scene b in the forward pass and runs Mitsuba's
+`render_backward` on scene b in the backward pass. If another call reused a
+scene in between, the frame is written back first.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ponymitsuba.errors import InputError
+from ponymitsuba.scenes.camera import DEFAULT_FOV_DEG
+
+MODES = ("mask", "shading")
+
+
+@dataclass
+class RenderSettings:
+    """How to render.
+
+    Attributes:
+        width: image width in pixels.
+        height: image height in pixels.
+        fov_deg: horizontal field of view of every camera.
+        mode: "mask" (alpha only; colour channels equal the mask) or "shading"
+            (mask in alpha plus Lambertian colour, one pass).
+        spp: samples per pixel of the primal image.
+        spp_grad: samples per pixel of the interior (continuous) derivative.
+        silhouette_samples: silhouette samples per frame for the visibility
+            derivative (the main cost of the backward pass).
+        seed: base seed; None draws a fresh one each call so that the noise
+            of successive optimisation steps is independent.
+    """
+
+    width: int = 128
+    height: int = 128
+    fov_deg: float = DEFAULT_FOV_DEG
+    mode: str = "shading"
+    spp: int = 4
+    spp_grad: int = 4
+    silhouette_samples: int = 4096
+    seed: int | None = None
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise InputError(f"render mode must be one of {MODES}, got {self.mode!r}")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise InputError(f"image size must be positive, got {self.width} x {self.height}")
+        if self.spp <= 0 or self.spp_grad <= 0:
+            raise InputError(f"spp and spp_grad must be positive, got {self.spp} and {self.spp_grad}")
+        if self.silhouette_samples < 0:
+            raise InputError(f"silhouette_samples must be >= 0, got {self.silhouette_samples}")
+
+
+@dataclass
+class Lights:
+    """A directional light plus ambient, per frame (SPEC section 5).
+
+    Attributes:
+        direction: (B, 3) or (3,) direction towards the light, world space.
+        ambient: (B,) or scalar ambient intensity.
+        diffuse: (B,) or scalar directional intensity.
+    """
+
+    direction: torch.Tensor = field(default_factory=lambda: torch.tensor([0.3, 0.8, 0.5]))
+    ambient: torch.Tensor = field(default_factory=lambda: torch.tensor(0.3))
+    diffuse: torch.Tensor = field(default_factory=lambda: torch.tensor(0.7))
+
+
+_seed_counter = itertools.count(1)
+_scene_cache: dict = {}
+
+
+def _as_float_tensor(name: str, value, shape_hint: str) -> torch.Tensor:
+    if not isinstance(value, torch.Tensor):
+        value = torch.as_tensor(value, dtype=torch.float32)
+    if not torch.is_floating_point(value):
+        raise InputError(f"{name} must be a floating-point tensor {shape_hint}, got dtype {value.dtype}")
+    if not torch.isfinite(value).all():
+        raise InputError(f"{name} holds NaN or Inf values; refusing to write them into the scene")
+    return value
+
+
+def _check_inputs(vertices, faces, world_to_camera, albedo):
+    if not isinstance(vertices, torch.Tensor) or vertices.dim() != 3 or vertices.shape[-1] != 3:
+        shape = tuple(vertices.shape) if isinstance(vertices, torch.Tensor) else type(vertices).__name__
+        raise InputError(f"vertices must be a tensor [B, V, 3], got {shape}")
+    vertices = _as_float_tensor("vertices", vertices, "[B, V, 3]")
+    batch, num_vertices = vertices.shape[:2]
+    if batch == 0 or num_vertices == 0:
+        raise InputError(f"empty mesh or batch: vertices has shape {tuple(vertices.shape)}")
+    faces = torch.as_tensor(faces)
+    if faces.dim() != 2 or faces.shape[-1] != 3 or faces.shape[0] == 0:
+        raise InputError(f"faces must be a non-empty integer tensor [F, 3], got shape {tuple(faces.shape)}")
+    if torch.is_floating_point(faces):
+        raise InputError(f"faces must be integer indices, got dtype {faces.dtype}")
+    if int(faces.min()) < 0 or int(faces.max()) >= num_vertices:
+        raise InputError(f"faces index vertices out of range [0, {num_vertices}): min {int(faces.min())}, max {int(faces.max())}")
+    world_to_camera = _as_float_tensor("cameras", world_to_camera, "[B, 4, 4]")
+    if world_to_camera.shape == (4, 4):
+        world_to_camera = world_to_camera.expand(batch, 4, 4)
+    if world_to_camera.shape != (batch, 4, 4):
+        raise InputError(f"cameras must be world-to-camera matrices [B, 4, 4] or [4, 4], got {tuple(world_to_camera.shape)} for B={batch}")
+    if albedo is not None:
+        albedo = _as_float_tensor("albedo", albedo, "[B, V, 3], [V, 3] or [3]")
+        if albedo.shape[-1] != 3 or albedo.dim() > 3 or (albedo.dim() >= 2 and albedo.shape[-2] != num_vertices):
+            raise InputError(f"albedo must be [B, V, 3], [V, 3] or [3] with V={num_vertices}, got {tuple(albedo.shape)}")
+        albedo = albedo.expand(batch, num_vertices, 3) if albedo.dim() < 3 else albedo
+        if albedo.shape[0] != batch:
+            raise InputError(f"albedo batch {albedo.shape[0]} does not match vertices batch {batch}")
+    return vertices, faces, world_to_camera, albedo
+
+
+def _lights_tensors(lights: Lights | None, batch: int, dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    lights = lights or Lights()
+    direction = _as_float_tensor("light direction", lights.direction, "[B, 3]").to(dtype)
+    ambient = _as_float_tensor("ambient", lights.ambient, "[B]").to(dtype)
+    diffuse = _as_float_tensor("diffuse", lights.diffuse, "[B]").to(dtype)
+    if direction.shape[-1] != 3 or direction.dim() > 2:
+        raise InputError(f"light direction must be [B, 3] or [3], got {tuple(direction.shape)}")
+    if (direction.norm(dim=-1) < 1e-8).any():
+        raise InputError("light direction has zero length")
+    return direction.expand(batch, 3), ambient.expand(batch), diffuse.expand(batch)
+
+
+def _scenes_for(settings: RenderSettings, faces: torch.Tensor, num_vertices: int, batch: int) -> list:
+    """One cached training scene per frame slot of the batch."""
+    from ponymitsuba.scenes.training import SceneKey, TrainingScene
+
+    faces_np = faces.detach().cpu().numpy().astype(np.int64)
+    key = SceneKey(
+        mode=settings.mode,
+        num_vertices=num_vertices,
+        faces_digest=hash(faces_np.tobytes()),
+        width=int(settings.width),
+        height=int(settings.height),
+        fov_deg=float(settings.fov_deg),
+        silhouette_samples=int(settings.silhouette_samples),
+    )
+    pool = _scene_cache.get(key)
+    if pool is None:
+        if len(_scene_cache) >= 4:  # a few configurations in flight (e.g. train and eval resolutions)
+            _scene_cache.pop(next(iter(_scene_cache)))
+        pool = _scene_cache[key] = []
+    while len(pool) < batch:
+        pool.append(TrainingScene(key, faces_np))
+    return pool[:batch]
+
+
+class _MitsubaRender(torch.autograd.Function):
+    """Camera-space vertices, light and albedo -> RGBA images, one frame at a time."""
+
+    @staticmethod
+    def forward(ctx, vertices_cam, light_dir_cam, ambient, diffuse, albedo, scenes, settings, seed):
+        # vertices_cam: [B, V, 3]  light_dir_cam: [B, 3]  ambient, diffuse: [B]  albedo: [B, V, 3]
+        shading = settings.mode == "shading"
+        v_np = vertices_cam.detach().cpu().numpy()
+        l_np = light_dir_cam.detach().cpu().numpy()
+        a_np = ambient.detach().cpu().numpy()
+        d_np = diffuse.detach().cpu().numpy()
+        alb_np = albedo.detach().cpu().numpy() if shading else None
+        images, written, generations = [], [], []
+        for b, scene in enumerate(scenes):
+            light = (l_np[b], a_np[b], d_np[b]) if shading else None
+            written.append(scene.set_frame(v_np[b], light, alb_np[b] if shading else None))
+            generations.append(scene.generation)
+            images.append(scene.render(seed=seed + 2 * b, spp=settings.spp))
+        ctx.scenes, ctx.settings, ctx.seed = scenes, settings, seed
+        ctx.arrays = (v_np, l_np, a_np, d_np, alb_np)
+        ctx.written, ctx.generations = written, generations
+        ctx.dtype, ctx.device = vertices_cam.dtype, vertices_cam.device
+        return torch.from_numpy(np.stack(images)).to(device=vertices_cam.device, dtype=vertices_cam.dtype)
+
+    @staticmethod
+    def backward(ctx, grad_images):
+        import drjit as dr
+
+        from ponymitsuba.scenes import training as keys
+
+        grad_np = grad_images.detach().cpu().numpy().astype(np.float32)
+        if not np.isfinite(grad_np).all():
+            raise FloatingPointError("the loss gradient reaching the renderer holds NaN or Inf; check the loss")
+        v_np, l_np, a_np, d_np, alb_np = ctx.arrays
+        shading = ctx.settings.mode == "shading"
+        g_v = np.zeros_like(v_np)
+        g_l, g_a, g_d = np.zeros_like(l_np), np.zeros_like(a_np), np.zeros_like(d_np)
+        g_alb = np.zeros_like(alb_np) if shading else None
+        for b, scene in enumerate(ctx.scenes):
+            if not grad_np[b].any():
+                continue
+            written = ctx.written[b]
+            if scene.generation != ctx.generations[b]:
+                # Another render reused this scene since the forward pass: write our frame back.
+                light = (l_np[b], a_np[b], d_np[b]) if shading else None
+                written = scene.set_frame(v_np[b], light, alb_np[b] if shading else None)
+            for value in written.values():
+                dr.clear_grad(value)
+            scene.backward(grad_np[b], seed=ctx.seed + 2 * b + 1, spp=ctx.settings.spp_grad)
+            g_v[b] = np.array(dr.grad(written[keys.KEY_VERTICES])).reshape(-1, 3)
+            if shading:
+                g_l[b] = np.array(dr.grad(written[keys.KEY_LIGHT_DIRECTION])).reshape(3)
+                g_a[b] = np.array(dr.grad(written[keys.KEY_AMBIENT])).reshape(-1)[0]
+                g_d[b] = np.array(dr.grad(written[keys.KEY_DIFFUSE])).reshape(-1)[0]
+                g_alb[b] = np.array(dr.grad(written[keys.KEY_ALBEDO])).reshape(-1, 3)
+
+        def back(array):
+            return None if array is None else torch.from_numpy(array).to(device=ctx.device, dtype=ctx.dtype)
+
+        return back(g_v), back(g_l), back(g_a), back(g_d), back(g_alb), None, None, None
+
+
+def render(
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    cameras: torch.Tensor,
+    lights: Lights | None = None,
+    albedo: torch.Tensor | None = None,
+    settings: RenderSettings | None = None,
+) -> torch.Tensor:
+    """Render B frames of one mesh topology.
+
+    Args:
+        vertices: [B, V, 3] world-space positions (posed meshes).
+        faces: [F, 3] integer vertex indices shared by every frame.
+        cameras: [B, 4, 4] or [4, 4] world-to-camera rigid transforms, OpenCV
+            axes (x right, y down, z forward), see `ponymitsuba.scenes.camera`.
+        lights: directional + ambient light per frame, world space.
+        albedo: [B, V, 3], [V, 3] or [3] linear RGB albedo (shading mode).
+        settings: resolution, mode, sample counts, seed.
+
+    Returns:
+        [B, H, W, 4] linear images: colour premultiplied by coverage (black
+        background) and the soft mask in channel 3. Differentiable w.r.t.
+        vertices, cameras, light parameters and albedo.
+    """
+    settings = settings or RenderSettings()
+    settings.validate()
+    vertices, faces, world_to_camera, albedo = _check_inputs(vertices, faces, cameras, albedo)
+    batch, num_vertices = vertices.shape[:2]
+    dtype = vertices.dtype
+    rotation = world_to_camera[:, :3, :3].to(dtype)  # [B, 3, 3]
+    translation = world_to_camera[:, :3, 3].to(dtype)  # [B, 3]
+    vertices_cam = vertices @ rotation.transpose(1, 2) + translation[:, None, :]  # [B, V, 3]
+    direction, ambient, diffuse = _lights_tensors(lights, batch, dtype)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    light_dir_cam = (rotation @ direction[:, :, None])[..., 0]  # [B, 3]
+    if albedo is None:
+        albedo = torch.full((batch, num_vertices, 3), 0.5, dtype=dtype)
+    seed = settings.seed if settings.seed is not None else next(_seed_counter) * 1000003 % (2**31 - 1)
+    scenes = _scenes_for(settings, faces, num_vertices, batch)
+    return _MitsubaRender.apply(vertices_cam, light_dir_cam, ambient, diffuse, albedo.to(dtype), scenes, settings, int(seed))

@@ -1,0 +1,135 @@
+"""The training scene: one object seen by a fixed camera, re-posed frame by frame.
+
+The camera sits at the origin looking down +z with OpenCV axes (x right,
+y down); callers move the object into camera space in torch, so camera-pose
+gradients flow through torch and Mitsuba never needs a sensor derivative.
+This class owns the Mitsuba scene and every parameter key the bridge uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ponymitsuba.backend import mitsuba
+
+KEY_VERTICES = "object.vertex_positions"
+KEY_ALBEDO = "object.vertex_albedo"
+KEY_LIGHT_DIRECTION = "integrator.light_direction"
+KEY_AMBIENT = "integrator.ambient"
+KEY_DIFFUSE = "integrator.diffuse"
+
+INTEGRATOR_BY_MODE = {"mask": "ponymitsuba_silhouette", "shading": "ponymitsuba_shading"}
+_OPENCV_TO_MITSUBA = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class SceneKey:
+    """What makes two training scenes interchangeable."""
+
+    mode: str
+    num_vertices: int
+    faces_digest: int
+    width: int
+    height: int
+    fov_deg: float
+    silhouette_samples: int
+
+
+class TrainingScene:
+    """A Mitsuba scene of one mesh in camera space, for the torch bridge.
+
+    The bridge keeps one scene per frame of a batch: each scene's BVH then
+    still matches its frame when the backward pass runs, so no frame pays for
+    a second rebuild (about 6 ms a frame, a third of a step's cost).
+    `generation` counts writes, so a caller can tell whether the frame it
+    wrote is still the one in the scene.
+    """
+
+    generation: int = 0
+
+    def __init__(self, key: SceneKey, faces: np.ndarray):
+        mi = mitsuba()
+        import drjit as dr
+
+        import ponymitsuba.integrators  # noqa: F401  (registers the integrators)
+
+        if key.mode not in INTEGRATOR_BY_MODE:
+            raise ValueError(f"unknown render mode {key.mode!r}; choose one of {sorted(INTEGRATOR_BY_MODE)}")
+        self.key = key
+        self.mode = key.mode
+        mesh = mi.Mesh("object", vertex_count=key.num_vertices, face_count=faces.shape[0], has_vertex_normals=True)
+        mesh_params = mi.traverse(mesh)
+        mesh_params["faces"] = dr.ravel(mi.Vector3u(np.ascontiguousarray(faces, dtype=np.uint32).T))
+        mesh_params["vertex_positions"] = mi.Float(np.zeros(3 * key.num_vertices, dtype=np.float32))
+        mesh_params.update()
+        if self.mode == "shading":
+            mesh.add_attribute("vertex_albedo", 3, mi.Float(np.full(3 * key.num_vertices, 0.5, dtype=np.float32)))
+        self.scene = mi.load_dict(
+            {
+                "type": "scene",
+                "integrator": {"type": INTEGRATOR_BY_MODE[self.mode], "silhouette_samples": key.silhouette_samples},
+                "sensor": {
+                    "type": "perspective",
+                    "fov": key.fov_deg,
+                    "fov_axis": "x",
+                    "near_clip": 0.01,
+                    "far_clip": 1e4,
+                    "to_world": mi.ScalarTransform4f(_OPENCV_TO_MITSUBA.tolist()),
+                    "sampler": {"type": "independent", "sample_count": 1},
+                    "film": {
+                        "type": "hdrfilm",
+                        "width": key.width,
+                        "height": key.height,
+                        "pixel_format": "rgba",
+                        "rfilter": {"type": "box"},
+                    },
+                },
+                "object": mesh,
+            }
+        )
+        self.integrator = self.scene.integrator()
+        self.params = mi.traverse(self.scene)
+        keep = [KEY_VERTICES] + ([KEY_ALBEDO, KEY_LIGHT_DIRECTION, KEY_AMBIENT, KEY_DIFFUSE] if self.mode == "shading" else [])
+        self.params.keep(keep)
+
+    def set_frame(self, vertices: np.ndarray, light=None, albedo: np.ndarray | None = None, grad: bool = True) -> dict:
+        """Write one frame into the scene; with `grad`, the written variables track gradients.
+
+        Gradient tracking is on by default and costs nothing in a primal
+        render; it must be on when the BVH is built for the mesh to take part
+        in silhouette sampling later.
+
+        vertices: (V, 3) float32 camera-space positions. light: (direction (3,),
+        ambient, diffuse) or None. albedo: (V, 3) or None. Returns the drjit
+        variables written, by key, for reading their gradients after a backward pass.
+        """
+        mi = mitsuba()
+        import drjit as dr
+
+        written = {KEY_VERTICES: mi.Float(np.ascontiguousarray(vertices, dtype=np.float32).ravel())}
+        if self.mode == "shading":
+            if light is not None:
+                direction, ambient, diffuse = light
+                written[KEY_LIGHT_DIRECTION] = mi.Vector3f(*[float(c) for c in direction])
+                written[KEY_AMBIENT] = mi.Float(float(ambient))
+                written[KEY_DIFFUSE] = mi.Float(float(diffuse))
+            if albedo is not None:
+                written[KEY_ALBEDO] = mi.Float(np.ascontiguousarray(albedo, dtype=np.float32).ravel())
+        for key, value in written.items():
+            if grad:
+                dr.enable_grad(value)
+            self.params[key] = value
+        self.params.update()
+        self.generation += 1
+        return {key: self.params[key] for key in written}
+
+    def render(self, seed: int, spp: int) -> np.ndarray:
+        """Primal RGBA image (H, W, 4) of the frame last written."""
+        return np.array(self.integrator.render(self.scene, seed=seed, spp=spp), dtype=np.float32)
+
+    def backward(self, grad_image: np.ndarray, seed: int, spp: int) -> None:
+        """Accumulate d(sum(grad_image * image)) into the variables written with grad=True."""
+        mi = mitsuba()
+        self.integrator.render_backward(self.scene, self.params, mi.TensorXf(np.ascontiguousarray(grad_image, dtype=np.float32)), seed=seed, spp=spp)
