@@ -281,6 +281,9 @@ def clean_mesh(mesh: TriMesh, options: CleanOptions | None = None) -> CleanResul
     if opt.close_holes_max_edges > 0:
         step("close holes", _filter("meshing_close_holes", maxholesize=int(opt.close_holes_max_edges),
                                     newfaceselected=False, selfintersection=True, refinehole=False))
+        # pymeshlab leaves holes it cannot triangulate without degenerate faces
+        # (e.g. a hole pinched at a vertex that the non-manifold repair split).
+        step("fan-fill remaining holes", lambda x: _fan_fill_holes(x, int(opt.close_holes_max_edges)))
     if opt.orient:
         step("orient coherently", _filter("meshing_re_orient_faces_coherently"))
         step("orient outward", _orient_outward)
@@ -352,6 +355,60 @@ def _filter(name: str, **params: Any) -> Callable[[_Work], tuple[_Work, str]]:
         return _Work.of(ms), ""
 
     return run
+
+
+def _boundary_loops(f: np.ndarray) -> list[list[int]]:
+    """Closed loops of boundary edges (edges of exactly one face), as vertex lists.
+
+    Walked without regard to winding (which may still be incoherent here);
+    a vertex where two loops touch is simply visited twice.
+    """
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    keys, counts = np.unique(np.sort(half, axis=1), axis=0, return_counts=True)
+    unused: dict[int, list[int]] = {}
+    for (a, b), c in zip(keys.tolist(), counts.tolist()):
+        if c == 1:
+            unused.setdefault(a, []).append(b)
+            unused.setdefault(b, []).append(a)
+    loops = []
+    while unused:
+        start = next(iter(unused))
+        loop, cur = [start], start
+        while True:
+            nxt = unused[cur].pop()
+            unused[nxt].remove(cur)
+            for vertex in (cur, nxt):
+                if not unused[vertex]:
+                    del unused[vertex]
+            if nxt == start:
+                break
+            loop.append(nxt)
+            cur = nxt
+            if cur not in unused:  # an open chain (should not happen on a mesh)
+                loop = []
+                break
+        if len(loop) >= 3:
+            loops.append(loop)
+    return loops
+
+
+def _fan_fill_holes(w: _Work, max_edges: int) -> tuple[_Work, str]:
+    """Close each boundary loop of at most `max_edges` edges with a fan around a
+    new vertex at its centroid, each new face wound against its neighbour."""
+    loops = [loop for loop in _boundary_loops(w.f) if len(loop) <= max_edges]
+    if not loops:
+        return w, ""
+    half = {(int(a), int(b)) for a, b in np.concatenate([w.f[:, [0, 1]], w.f[:, [1, 2]], w.f[:, [2, 0]]])}
+    v, ids, faces = [w.v], [w.ids], [w.f]
+    centre = len(w.v)
+    for loop in loops:
+        v.append(w.v[loop].mean(0, keepdims=True))
+        ids.append(np.array([np.nan]))  # a new vertex: no input identity
+        for i in range(len(loop)):
+            a, b = loop[i], loop[(i + 1) % len(loop)]
+            faces.append(np.array([[b, a, centre]] if (a, b) in half else [[a, b, centre]]))
+        centre += 1
+    return _Work(np.concatenate(v), np.concatenate(faces).astype(np.int64), np.concatenate(ids)), f"filled {len(loops)} hole(s)"
 
 
 def _drop_dangling_fins(w: _Work) -> tuple[_Work, str]:

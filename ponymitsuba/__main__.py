@@ -1,0 +1,5 @@
+import sys
+
+from ponymitsuba.cli import main
+
+sys.exit(main())

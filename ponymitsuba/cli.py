@@ -1,0 +1,115 @@
+"""The `ponymitsuba` command: parse arguments, call the library, print.
+
+Subcommands:
+    ponymitsuba demo [--out DIR]            built-in animal -> rig -> pose -> one Mitsuba frame
+    ponymitsuba mesh clean IN OUT           clean a mesh with pymeshlab, print the report
+    ponymitsuba mesh rig IN OUT             clean + rig; writes mesh, skeleton + weights, picture
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ponymitsuba.errors import PonymitsubaError
+
+
+def _add_clean_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--up", default="+y", help="the input's up axis, e.g. +z (default +y)")
+    parser.add_argument("--forward", default="+z", help="the input's head direction, e.g. -x (default +z)")
+    parser.add_argument("--target-faces", type=int, default=None, help="decimate (or remesh) to about this many faces")
+    parser.add_argument("--remesh", action="store_true", help="isotropic remeshing instead of decimation")
+    parser.add_argument("--close-holes", type=int, default=30, metavar="EDGES", help="fill holes of at most this many edges (0: off)")
+    parser.add_argument("--keep-largest", action="store_true", help="keep only the largest connected component")
+    parser.add_argument("--no-normalise", action="store_true", help="keep the input's frame and scale")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ponymitsuba", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="smoke run: build, rig, pose and render the built-in animal")
+    demo.add_argument("--out", default="out", help="output folder (default out/)")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the built-in animal")
+    demo.add_argument("--resolution", type=int, default=256)
+    demo.add_argument("--spp", type=int, default=64)
+    demo.set_defaults(func=_run_demo)
+
+    mesh = sub.add_parser("mesh", help="instance mesh tools").add_subparsers(dest="mesh_command", required=True)
+    clean = mesh.add_parser("clean", help="clean a mesh and print what changed")
+    clean.add_argument("input")
+    clean.add_argument("output")
+    clean.add_argument("--json", action="store_true", help="print the report as JSON")
+    _add_clean_options(clean)
+    clean.set_defaults(func=_run_mesh_clean)
+
+    rig = mesh.add_parser("rig", help="clean and rig a mesh (the built-in animal if IN is 'builtin')")
+    rig.add_argument("input", help="mesh file, or 'builtin[:SEED]' for the procedural animal")
+    rig.add_argument("output", help="output folder")
+    rig.add_argument("--skinning", choices=("supp", "public"), default="supp", help="skinning weights: supp Eq. 2 (default) or the public code's")
+    _add_clean_options(rig)
+    rig.set_defaults(func=_run_mesh_rig)
+    return parser
+
+
+def _clean_options(args):
+    from ponymitsuba.mesh.clean import CleanOptions
+
+    return CleanOptions(
+        close_holes_max_edges=args.close_holes,
+        target_faces=args.target_faces,
+        remesh=args.remesh,
+        keep_largest_component=args.keep_largest,
+    )
+
+
+def _run_mesh_clean(args) -> int:
+    import json
+
+    from ponymitsuba.instance import prepare_instance
+    from ponymitsuba.mesh.io import save_mesh
+
+    instance = prepare_instance(args.input, _clean_options(args), up=args.up, forward=args.forward, normalise=not args.no_normalise)
+    save_mesh(args.output, instance.mesh)
+    if args.json:
+        print(json.dumps(instance.clean.report.to_dict(), indent=2))
+    else:
+        print(instance.clean.report.to_text())
+        print(f"wrote {args.output}")
+    return 0
+
+
+def _run_mesh_rig(args) -> int:
+    from ponymitsuba.instance import describe_skeleton, prepare_instance, write_rig
+
+    instance = prepare_instance(args.input, _clean_options(args), up=args.up, forward=args.forward, normalise=not args.no_normalise, skinning=args.skinning)
+    paths = write_rig(instance, args.output)
+    print(instance.clean.report.to_text())
+    print(describe_skeleton(instance.skeleton))
+    for path in paths:
+        print(f"wrote {path}")
+    return 0
+
+
+def _run_demo(args) -> int:
+    from ponymitsuba.demo import run_demo
+
+    for path in run_demo(args.out, seed=args.seed, resolution=args.resolution, spp=args.spp):
+        print(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except PonymitsubaError as exc:
+        print(f"ponymitsuba: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ponymitsuba: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,27 @@
+"""Shared fixtures: real data folders and the posed built-in animal."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    if not DATA.is_dir():
+        pytest.skip(f"real data not found at {DATA}")
+    return DATA
+
+
+@pytest.fixture(scope="session")
+def posed_animal():
+    """The built-in animal (seed 0), rigged and posed mid-stride: (vertices [V, 3], faces [F, 3])."""
+    from ponymitsuba.demo import stride_pose
+    from ponymitsuba.instance import builtin_instance
+
+    instance = builtin_instance(seed=0, skinning="public")
+    rotations = stride_pose(instance.skeleton)
+    posed = instance.pose(rotations[None], torch.zeros(1, 3), torch.zeros(1, 3))[0]
+    return posed.detach().float(), torch.as_tensor(instance.mesh.faces)
