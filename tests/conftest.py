@@ -4,8 +4,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from ponymitsuba.shared_data import shared_data_dir
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data_dir()
 
 
 @pytest.fixture(scope="session")

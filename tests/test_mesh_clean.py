@@ -16,8 +16,9 @@ from ponymitsuba.mesh import io as mesh_io
 from ponymitsuba.mesh.clean import CleanOptions, CleanResult, clean_mesh, closest_points_on_mesh, topology
 from ponymitsuba.mesh.io import load_mesh, save_mesh
 from ponymitsuba.mesh.types import TriMesh
+from ponymitsuba.shared_data import shared_data_dir
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data_dir()
 
 
 # ------------------------------------------------------------------ builders

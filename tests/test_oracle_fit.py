@@ -13,8 +13,9 @@ from ponymitsuba.mesh.normalise import normalise
 from ponymitsuba.mesh.types import TriMesh
 from ponymitsuba.rig.fit import fit_poses_3d
 from ponymitsuba.rig.skeleton import build_skeleton
+from ponymitsuba.shared_data import shared_data_dir
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data_dir()
 HORSE = DATA / "horse_gallop" / "horse_gallop.npz"
 
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"real data folder {DATA} is missing")

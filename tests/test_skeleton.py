@@ -11,8 +11,9 @@ from ponymitsuba.mesh.normalise import normalise
 from ponymitsuba.mesh.types import TriMesh
 from ponymitsuba.rig.skeleton import LEG_NAMES, LEG_QUADRANTS, ROOT_JOINT, build_skeleton
 from ponymitsuba.rig.skinning import skinning_weights
+from ponymitsuba.shared_data import shared_data_dir
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data_dir()
 HORSE = DATA / "horse_gallop" / "horse_gallop.npz"
 
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"real data folder {DATA} is missing")

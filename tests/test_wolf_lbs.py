@@ -8,8 +8,9 @@ import torch
 
 from ponymitsuba.rig.libigl_io import read_dmat, read_obj_vertices, read_tgf, read_tmat, tmat_to_matrices
 from ponymitsuba.rig.skinning import lbs
+from ponymitsuba.shared_data import shared_data_dir
 
-WOLF = Path(__file__).resolve().parents[2] / "shared" / "data" / "wolf_rig"
+WOLF = shared_data_dir() / "wolf_rig"
 
 pytestmark = pytest.mark.skipif(not WOLF.is_dir(), reason=f"real data folder {WOLF} is missing")
 
