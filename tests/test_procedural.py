@@ -164,3 +164,22 @@ def test_invalid_params_raise_value_error(change, field):
     params = dataclasses.replace(QuadrupedParams(), **change)
     with pytest.raises(ValueError, match=field):
         make_quadruped(params=params)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_skeleton_heuristic_succeeds(seed):
+    """The rig heuristic finds 20 bones with each foot on its own hoof."""
+    from ponymitsuba.rig.skeleton import build_skeleton
+
+    mesh = _animal(seed)
+    skeleton = build_skeleton(mesh.vertices)
+    assert skeleton.num_bones == 20
+    feet = skeleton.joints.numpy()[skeleton.foot_joints]
+    v = mesh.vertices
+    height = np.ptp(v[:, 1])
+    assert (feet[:, 1] - v[:, 1].min() < 0.05 * height).all()
+    for a, b in itertools.combinations(feet, 2):
+        assert np.linalg.norm(a - b) > 0.2
+    # Front feet in front (+z), left feet on +x, in the documented leg order.
+    signs = np.sign(feet[:, [0, 2]])
+    assert signs.tolist() == [[1, 1], [1, -1], [-1, -1], [-1, 1]]
