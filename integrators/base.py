@@ -114,7 +114,7 @@ class SilhouetteAwareIntegrator(PSIntegrator):
             # A fixed budget per frame: the estimator's cost stops scaling with image area.
             sampler = sensor.sampler().fork()
             sampler.set_sample_count(1)
-            sampler.seed(dr.opaque(mi.UInt32, 0x5117 + self._seed_offset), budget)
+            sampler.seed(self._silhouette_seed, budget)
             scale = float(width * height) / budget
         else:
             scale = 1.0 / spp
@@ -158,11 +158,13 @@ class SilhouetteAwareIntegrator(PSIntegrator):
         film.put_block(block)
         return film.develop()
 
-    _seed_offset = 0
+    _silhouette_seed = 0x5117
 
     def render_ad(self, scene, sensor, seed, spp, mode):
-        # Decorrelate the fixed-budget silhouette samples across calls.
-        self._seed_offset = int(seed) * 7919 % (2**31)
+        # Decorrelate the fixed-budget silhouette samples across calls. Pass
+        # `seed` as an opaque mi.UInt32: a Python int is baked into the
+        # kernels as a literal, and every new seed then recompiles them.
+        self._silhouette_seed = mi.UInt32(seed) * 7919 + 0x5117
         return super().render_ad(scene, sensor, seed, spp, mode)
 
     def to_string(self):
