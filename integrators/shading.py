@@ -46,6 +46,15 @@ from ponymitsuba.integrators.base import SilhouetteAwareIntegrator
 ALBEDO_ATTRIBUTE = "vertex_albedo"
 
 
+def lambertian(albedo, normal, light_direction, ambient, diffuse):
+    """albedo * (ambient + diffuse * max(0, l . n)): the shading model of SPEC section 5.
+
+    Shared by this integrator and the batched renderer (`integrators.batched`).
+    """
+    cosine = dr.maximum(dr.dot(dr.normalize(light_direction), normal), 0.0)
+    return albedo * (ambient + diffuse * cosine)
+
+
 class ShadingIntegrator(SilhouetteAwareIntegrator):
     def __init__(self, props: mi.Properties):
         super().__init__(props)
@@ -74,9 +83,7 @@ class ShadingIntegrator(SilhouetteAwareIntegrator):
             has_attr = si.shape.has_attribute(ALBEDO_ATTRIBUTE, active)
             attr = si.shape.eval_attribute_3(ALBEDO_ATTRIBUTE, si, active & has_attr)
             albedo = dr.select(has_attr, attr, albedo)
-        n = si.sh_frame.n
-        cosine = dr.maximum(dr.dot(dr.normalize(self.light_direction), n), 0.0)
-        return albedo * (self.ambient + self.diffuse * cosine)
+        return lambertian(albedo, si.sh_frame.n, self.light_direction, self.ambient, self.diffuse)
 
 
 mi.register_integrator("ponymitsuba_shading", lambda props: ShadingIntegrator(props))

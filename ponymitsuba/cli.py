@@ -4,6 +4,7 @@ Subcommands:
     ponymitsuba demo [--out DIR]            built-in animal -> rig -> pose -> one Mitsuba frame
     ponymitsuba mesh clean IN OUT           clean a mesh with pymeshlab, print the report
     ponymitsuba mesh rig IN OUT             clean + rig; writes mesh, skeleton + weights, picture
+    ponymitsuba bench render [--json]       renderer benchmark (ratios against a baseline in the same run)
 """
 
 from __future__ import annotations
@@ -34,6 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--resolution", type=int, default=256)
     demo.add_argument("--spp", type=int, default=64)
     demo.set_defaults(func=_run_demo)
+
+    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
+    from ponymitsuba.bench import render as bench_render
+
+    render_bench = bench.add_parser("render", help="differentiable renderer vs the torch reference on a 10-frame clip")
+    bench_render.add_arguments(render_bench)
+    render_bench.set_defaults(func=bench_render.main)
 
     mesh = sub.add_parser("mesh", help="instance mesh tools").add_subparsers(dest="mesh_command", required=True)
     clean = mesh.add_parser("clean", help="clean a mesh and print what changed")

@@ -125,21 +125,13 @@ class TrainingScene:
         self.generation += 1
         return {key: self.params[key] for key in written}
 
-    def render(self, seed: int, spp: int) -> np.ndarray:
+    def render(self, seed, spp: int) -> np.ndarray:
         """Primal RGBA image (H, W, 4) of the frame last written."""
-        return np.array(self.integrator.render(self.scene, seed=_opaque_seed(seed), spp=spp), dtype=np.float32)
+        return np.array(self.integrator.render(self.scene, seed=seed, spp=spp), dtype=np.float32)
 
-    def backward(self, grad_image: np.ndarray, seed: int, spp: int) -> None:
+    def backward(self, grad_image: np.ndarray, seed, spp: int) -> None:
         """Accumulate d(sum(grad_image * image)) into the variables written with grad=True."""
         mi = mitsuba()
         grad = mi.TensorXf(np.ascontiguousarray(grad_image, dtype=np.float32))
-        self.integrator.render_backward(self.scene, self.params, grad, seed=_opaque_seed(seed), spp=spp)
+        self.integrator.render_backward(self.scene, self.params, grad, seed=seed, spp=spp)
 
-
-def _opaque_seed(seed: int):
-    """The seed as an opaque JIT variable: a Python int would be baked into
-    the kernels as a literal, so each new seed would compile new kernels."""
-    mi = mitsuba()
-    import drjit as dr
-
-    return dr.opaque(mi.UInt32, int(seed) % (2**32))

@@ -177,11 +177,16 @@ def test_camera_rotation(mode):
     check_gradient(loss_of, torch.zeros(1), [torch.ones(1)], math.radians(0.5), mode)
 
 
-def test_every_frame_of_a_batch_gets_its_own_gradient():
+@pytest.mark.parametrize("engine", ["batched", "per_frame"])
+def test_every_frame_of_a_batch_gets_its_own_gradient(engine):
     """10 frames in one call: none gets zero, and each equals that frame rendered alone.
 
     Frame b of a call with seed s draws its samples from seed s + 2b, so the
-    same frame rendered alone with seed s + 2b must give the same gradient.
+    same frame rendered alone with seed s + 2b sees the same random numbers.
+    The per-frame engine then gives identical gradients. The batched engine
+    places frame b's copy of the mesh at its own offset in one scene, so its
+    floating-point values (and with them which silhouette edges are found)
+    differ slightly for b > 0: there the comparison is of means over seeds.
     """
     frames = 10
     target = target_image("mask", (0.0, 0.0, 0.0))
@@ -189,15 +194,46 @@ def test_every_frame_of_a_batch_gets_its_own_gradient():
 
     def grads(t, seed):
         t = t.clone().requires_grad_()
-        img = render(BASE[None] + t[:, None, :], FACES, CAMERA, settings=RenderSettings(mode="mask", seed=seed, **AD_SETTINGS))
+        img = render(BASE[None] + t[:, None, :], FACES, CAMERA, settings=RenderSettings(mode="mask", seed=seed, engine=engine, **AD_SETTINGS))
         ((img[..., 3] - target[..., 3]) ** 2).mean(dim=(1, 2)).sum().backward()
         return t.grad
 
     batched = grads(offsets, 20)
     norms = batched.norm(dim=1)
     assert (norms > 0.1 * norms.max()).all(), f"frames with (near) zero gradient: {norms}"
-    for b in (0, 4, 9):
-        alone = grads(offsets[b : b + 1], 20 + 2 * b)[0]
-        assert torch.allclose(batched[b], alone, rtol=1e-4, atol=1e-6 * float(alone.norm())), (b, batched[b], alone)
-    # And the frames differ from each other as their poses do.
-    assert (batched[0] - batched[9]).norm() > 0.1 * norms.max()
+    assert (batched[0] - batched[9]).norm() > 0.1 * norms.max()  # frames differ as their poses do
+    alone0 = grads(offsets[:1], 20)[0]
+    assert torch.allclose(batched[0], alone0, rtol=1e-4, atol=1e-6 * float(alone0.norm())), (batched[0], alone0)
+    for b in (4, 9):
+        if engine == "per_frame":
+            alone = grads(offsets[b : b + 1], 20 + 2 * b)[0]
+            assert torch.allclose(batched[b], alone, rtol=1e-4, atol=1e-6 * float(alone.norm())), (b, batched[b], alone)
+        else:
+            seeds = range(30, 36)
+            in_batch = torch.stack([grads(offsets, s)[b] for s in seeds]).mean(0)
+            alone = torch.stack([grads(offsets[b : b + 1], s + 2 * b)[0] for s in seeds]).mean(0)
+            assert (in_batch - alone).norm() < 0.05 * alone.norm(), (b, in_batch, alone)
+
+
+@pytest.mark.parametrize("mode", ["mask", "shading"])
+def test_batched_engine_matches_per_frame_reference(mode):
+    """The fast path against the registered integrators: same images, same expected gradients."""
+    offsets = torch.tensor([[0.05 * b - 0.1, 0.02 * b, 0.1 * b] for b in range(3)])
+    target = target_image(mode, (0.05, 0.0, 0.0))
+    albedo = (0.4 + 0.3 * torch.sigmoid(BASE * 2.0)).contiguous()
+
+    def run(engine, seed, spp=4):
+        t = offsets.clone().requires_grad_()
+        light = Lights(torch.tensor([[0.6, 0.5, 0.6], [0.1, 0.9, 0.3], [-0.5, 0.5, 0.7]]), torch.tensor([0.2, 0.3, 0.25]), torch.tensor([0.8, 0.6, 0.7]))
+        img = render(BASE[None] + t[:, None, :], FACES, CAMERA, light, albedo, RenderSettings(mode=mode, seed=seed, engine=engine, width=RES, height=RES, spp=spp, spp_grad=16, silhouette_samples=16384))
+        loss = mask_loss(img, target) if mode == "mask" else shade_loss(img, target)
+        loss.backward()
+        return img.detach(), t.grad
+
+    fast_img, _ = run("batched", 1, spp=64)
+    ref_img, _ = run("per_frame", 1, spp=64)
+    assert (fast_img - ref_img).abs().mean() < 2e-3
+    assert (fast_img[..., 3].sum() - ref_img[..., 3].sum()).abs() < 1e-3 * ref_img[..., 3].sum()
+    fast = torch.stack([run("batched", s)[1] for s in range(40, 46)]).mean(0)
+    ref = torch.stack([run("per_frame", s)[1] for s in range(40, 46)]).mean(0)
+    assert (fast - ref).norm() < 0.05 * ref.norm(), (fast, ref)

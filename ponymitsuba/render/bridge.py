@@ -24,6 +24,7 @@ from ponymitsuba.errors import InputError
 from ponymitsuba.scenes.camera import DEFAULT_FOV_DEG
 
 MODES = ("mask", "shading")
+ENGINES = ("batched", "per_frame")
 
 
 @dataclass
@@ -42,6 +43,9 @@ class RenderSettings:
             derivative (the main cost of the backward pass).
         seed: base seed; None draws a fresh one each call so that the noise
             of successive optimisation steps is independent.
+        engine: "batched" (all frames in one Mitsuba wavefront, the fast path)
+            or "per_frame" (the registered integrators, one Mitsuba render per
+            frame: the reference the fast path is tested against).
     """
 
     width: int = 128
@@ -52,8 +56,11 @@ class RenderSettings:
     spp_grad: int = 4
     silhouette_samples: int = 4096
     seed: int | None = None
+    engine: str = "batched"
 
     def validate(self) -> None:
+        if self.engine not in ENGINES:
+            raise InputError(f"render engine must be one of {ENGINES}, got {self.engine!r}")
         if self.mode not in MODES:
             raise InputError(f"render mode must be one of {MODES}, got {self.mode!r}")
         if int(self.width) <= 0 or int(self.height) <= 0:
@@ -80,7 +87,7 @@ class Lights:
 
 
 _seed_counter = itertools.count(1)
-_scene_cache: dict = {}
+_backend_cache: dict = {}
 
 
 def _as_float_tensor(name: str, value, shape_hint: str) -> torch.Tensor:
@@ -135,9 +142,10 @@ def _lights_tensors(lights: Lights | None, batch: int, dtype) -> tuple[torch.Ten
     return direction.expand(batch, 3), ambient.expand(batch), diffuse.expand(batch)
 
 
-def _scenes_for(settings: RenderSettings, faces: torch.Tensor, num_vertices: int, batch: int) -> list:
-    """One cached training scene per frame slot of the batch."""
-    from ponymitsuba.scenes.training import SceneKey, TrainingScene
+def _backend_for(settings: RenderSettings, faces: torch.Tensor, num_vertices: int):
+    """The cached backend (and its scenes) for this configuration."""
+    from ponymitsuba.render.backends import BatchedBackend, PerFrameBackend
+    from ponymitsuba.scenes.training import SceneKey
 
     faces_np = faces.detach().cpu().numpy().astype(np.int64)
     key = SceneKey(
@@ -149,76 +157,44 @@ def _scenes_for(settings: RenderSettings, faces: torch.Tensor, num_vertices: int
         fov_deg=float(settings.fov_deg),
         silhouette_samples=int(settings.silhouette_samples),
     )
-    pool = _scene_cache.get(key)
-    if pool is None:
-        if len(_scene_cache) >= 4:  # a few configurations in flight (e.g. train and eval resolutions)
-            _scene_cache.pop(next(iter(_scene_cache)))
-        pool = _scene_cache[key] = []
-    while len(pool) < batch:
-        pool.append(TrainingScene(key, faces_np))
-    return pool[:batch]
+    cache_key = (settings.engine, key)
+    backend = _backend_cache.get(cache_key)
+    if backend is None:
+        if len(_backend_cache) >= 4:  # a few configurations in flight (e.g. train and eval resolutions)
+            _backend_cache.pop(next(iter(_backend_cache)))
+        backend = _backend_cache[cache_key] = (BatchedBackend if settings.engine == "batched" else PerFrameBackend)(key, faces_np)
+    return backend
 
 
 class _MitsubaRender(torch.autograd.Function):
-    """Camera-space vertices, light and albedo -> RGBA images, one frame at a time."""
+    """Camera-space vertices, light and albedo -> RGBA images."""
 
     @staticmethod
-    def forward(ctx, vertices_cam, light_dir_cam, ambient, diffuse, albedo, scenes, settings, seed):
+    def forward(ctx, vertices_cam, light_dir_cam, ambient, diffuse, albedo, backend, settings, seed):
         # vertices_cam: [B, V, 3]  light_dir_cam: [B, 3]  ambient, diffuse: [B]  albedo: [B, V, 3]
+        from ponymitsuba.render.backends import FrameArrays
+
+        def np32(t):
+            return t.detach().cpu().numpy().astype(np.float32)
+
         shading = settings.mode == "shading"
-        v_np = vertices_cam.detach().cpu().numpy()
-        l_np = light_dir_cam.detach().cpu().numpy()
-        a_np = ambient.detach().cpu().numpy()
-        d_np = diffuse.detach().cpu().numpy()
-        alb_np = albedo.detach().cpu().numpy() if shading else None
-        images, written, generations = [], [], []
-        for b, scene in enumerate(scenes):
-            light = (l_np[b], a_np[b], d_np[b]) if shading else None
-            written.append(scene.set_frame(v_np[b], light, alb_np[b] if shading else None))
-            generations.append(scene.generation)
-            images.append(scene.render(seed=seed + 2 * b, spp=settings.spp))
-        ctx.scenes, ctx.settings, ctx.seed = scenes, settings, seed
-        ctx.arrays = (v_np, l_np, a_np, d_np, alb_np)
-        ctx.written, ctx.generations = written, generations
+        arrays = FrameArrays(np32(vertices_cam), np32(light_dir_cam), np32(ambient), np32(diffuse), np32(albedo) if shading else None)
+        images, state = backend.forward(arrays, seed, settings.spp)
+        ctx.backend, ctx.settings, ctx.seed, ctx.arrays, ctx.state = backend, settings, seed, arrays, state
         ctx.dtype, ctx.device = vertices_cam.dtype, vertices_cam.device
-        return torch.from_numpy(np.stack(images)).to(device=vertices_cam.device, dtype=vertices_cam.dtype)
+        return torch.from_numpy(images).to(device=vertices_cam.device, dtype=vertices_cam.dtype)
 
     @staticmethod
     def backward(ctx, grad_images):
-        import drjit as dr
-
-        from ponymitsuba.scenes import training as keys
-
         grad_np = grad_images.detach().cpu().numpy().astype(np.float32)
         if not np.isfinite(grad_np).all():
             raise FloatingPointError("the loss gradient reaching the renderer holds NaN or Inf; check the loss")
-        v_np, l_np, a_np, d_np, alb_np = ctx.arrays
-        shading = ctx.settings.mode == "shading"
-        g_v = np.zeros_like(v_np)
-        g_l, g_a, g_d = np.zeros_like(l_np), np.zeros_like(a_np), np.zeros_like(d_np)
-        g_alb = np.zeros_like(alb_np) if shading else None
-        for b, scene in enumerate(ctx.scenes):
-            if not grad_np[b].any():
-                continue
-            written = ctx.written[b]
-            if scene.generation != ctx.generations[b]:
-                # Another render reused this scene since the forward pass: write our frame back.
-                light = (l_np[b], a_np[b], d_np[b]) if shading else None
-                written = scene.set_frame(v_np[b], light, alb_np[b] if shading else None)
-            for value in written.values():
-                dr.clear_grad(value)
-            scene.backward(grad_np[b], seed=ctx.seed + 2 * b + 1, spp=ctx.settings.spp_grad)
-            g_v[b] = np.array(dr.grad(written[keys.KEY_VERTICES])).reshape(-1, 3)
-            if shading:
-                g_l[b] = np.array(dr.grad(written[keys.KEY_LIGHT_DIRECTION])).reshape(3)
-                g_a[b] = np.array(dr.grad(written[keys.KEY_AMBIENT])).reshape(-1)[0]
-                g_d[b] = np.array(dr.grad(written[keys.KEY_DIFFUSE])).reshape(-1)[0]
-                g_alb[b] = np.array(dr.grad(written[keys.KEY_ALBEDO])).reshape(-1, 3)
+        grads = ctx.backend.backward(ctx.arrays, ctx.state, grad_np, ctx.seed, ctx.settings.spp_grad)
 
         def back(array):
             return None if array is None else torch.from_numpy(array).to(device=ctx.device, dtype=ctx.dtype)
 
-        return back(g_v), back(g_l), back(g_a), back(g_d), back(g_alb), None, None, None
+        return back(grads.vertices), back(grads.light_direction), back(grads.ambient), back(grads.diffuse), back(grads.albedo), None, None, None
 
 
 def render(
@@ -259,5 +235,5 @@ def render(
     if albedo is None:
         albedo = torch.full((batch, num_vertices, 3), 0.5, dtype=dtype)
     seed = settings.seed if settings.seed is not None else next(_seed_counter) * 1000003 % (2**31 - 1)
-    scenes = _scenes_for(settings, faces, num_vertices, batch)
-    return _MitsubaRender.apply(vertices_cam, light_dir_cam, ambient, diffuse, albedo.to(dtype), scenes, settings, int(seed))
+    backend = _backend_for(settings, faces, num_vertices)
+    return _MitsubaRender.apply(vertices_cam, light_dir_cam, ambient, diffuse, albedo.to(dtype), backend, settings, int(seed))

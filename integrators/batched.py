@@ -1,0 +1,193 @@
+"""Batched light transport: every frame of a clip in one wavefront.
+
+The fast path of `ponymitsuba.render`. It renders a `BatchScene` (B mesh
+copies, one per frame, each in front of its own pinhole camera) with the same
+shading model and the same projective-sampling silhouette estimator as the
+registered integrators (`ponymitsuba_silhouette`, `ponymitsuba_shading`),
+which remain the per-frame reference it is tested against. What it does
+differently is organisational: one ray-generation kernel for B x H x W x spp
+rays, one silhouette pass over all frames (a fixed budget per frame), and a
+single backward traversal, so a step pays the JIT and tracing overheads once
+rather than B times.
+
+Estimators (box pixel filter, pixel centres at half-integers):
+
+* primal: the mean of `spp` jittered samples per pixel; alpha = coverage;
+* interior derivative (shading only): rays traced with gradients attached,
+  radiance weighted by the incoming image gradient;
+* silhouette derivative: points sampled on each frame's precomputed
+  silhouette, weighted by the (colour, alpha) difference between the ray that
+  hits and the ray that just misses, their normal motion, the pinhole's
+  Jacobian in pixel units and 1 / pdf.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+
+from ponymitsuba.integrators.shading import lambertian
+
+
+@dataclass
+class Pinhole:
+    """Intrinsics shared by every frame: principal point at the image centre."""
+
+    width: int
+    height: int
+    focal: float
+
+    @property
+    def half_diagonal_fov(self) -> float:
+        return math.atan(0.5 * math.hypot(self.width, self.height) / self.focal)
+
+
+@dataclass
+class FrameLights:
+    """Per-frame light, camera space: direction (B) Vector3f, ambient and diffuse (B) Float."""
+
+    direction: mi.Vector3f
+    ambient: mi.Float
+    diffuse: mi.Float
+
+
+def _rng(count: int, seed, stream: mi.UInt32) -> mi.PCG32:
+    """Independent streams: `seed` (per lane or shared) picks the sequence, `stream` the lane's place in it.
+
+    Frame b of a call with seed s draws from seed s + 2b, so a frame's
+    samples do not depend on which batch it is rendered in.
+    """
+    initstate = mi.UInt64(seed) * 0x9E3779B97F4A7C15 + 0x853C49E6748FEA9B
+    return mi.PCG32(count, initstate=initstate, initseq=mi.UInt64(stream))
+
+
+def _camera_rays(camera: Pinhole, frames: int, spp: int, seed, offsets: mi.Point3f):
+    """Jittered rays for every (frame, pixel, sample); returns (ray, frame, pixel index)."""
+    per_frame = camera.width * camera.height * spp
+    index = dr.arange(mi.UInt32, frames * per_frame)
+    frame = index // per_frame
+    pixel_in_frame = (index % per_frame) // spp
+    px = pixel_in_frame % camera.width
+    py = pixel_in_frame // camera.width
+    rng = _rng(frames * per_frame, seed + 2 * frame, index % per_frame)
+    u = mi.Float(px) + rng.next_float32()
+    v = mi.Float(py) + rng.next_float32()
+    direction = dr.normalize(mi.Vector3f((u - 0.5 * camera.width) / camera.focal, (v - 0.5 * camera.height) / camera.focal, 1.0))
+    origin = dr.gather(mi.Point3f, offsets, frame)
+    return mi.Ray3f(origin, direction), frame, frame * (camera.width * camera.height) + pixel_in_frame
+
+
+def _shade(shading: bool, si: mi.SurfaceInteraction3f, frame: mi.UInt32, lights: FrameLights | None, active: mi.Bool) -> mi.Color3f:
+    if not shading:
+        return mi.Color3f(1.0)
+    albedo = si.shape.eval_attribute_3("vertex_albedo", si, active)
+    direction = dr.gather(mi.Vector3f, lights.direction, frame, active)
+    ambient = dr.gather(mi.Float, lights.ambient, frame, active)
+    diffuse = dr.gather(mi.Float, lights.diffuse, frame, active)
+    return lambertian(albedo, si.sh_frame.n, direction, ambient, diffuse)
+
+
+def render_primal(scene, camera: Pinhole, shading: bool, lights: FrameLights | None, spp: int, seed) -> mi.TensorXf:
+    """(B, H, W, 4) images: premultiplied colour, coverage in alpha."""
+    frames = len(scene.shapes)
+    with dr.suspend_grad():
+        ray, frame, pixel = _camera_rays(camera, frames, spp, seed, mi.Point3f(*scene.offsets_jit))
+        si = scene.scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
+        hit = si.is_valid()
+        colour = dr.select(hit, _shade(shading, si, frame, lights, hit), mi.Color3f(0.0))
+        image = dr.zeros(mi.Float, frames * camera.width * camera.height * 4)
+        weight = 1.0 / spp
+        for c in range(3):
+            dr.scatter_add(image, colour[c] * weight, pixel * 4 + c)
+        dr.scatter_add(image, dr.select(hit, weight, 0.0), pixel * 4 + 3)
+        return mi.TensorXf(image, shape=(frames, camera.height, camera.width, 4))
+
+
+def _silhouette_term(scene, b: int, camera: Pinhole, shading: bool, lights, grad: mi.Float, samples: int, seed) -> mi.Float:
+    """Sum over frame b's silhouette samples of d(image)/d(params) . grad, attached to the parameters."""
+    shape = scene.shapes[b]
+    offset = scene.offsets[b]
+    viewpoint = mi.ScalarPoint3f(*[float(c) for c in offset])
+    with dr.suspend_grad():
+        indices, weights = shape.precompute_silhouette(viewpoint)
+        if dr.width(weights) == 0:
+            return mi.Float(0.0)
+        distribution = mi.DiscreteDistribution(weights)
+        rng = _rng(samples, seed + 2 * b, dr.arange(mi.UInt32, samples) + 0x5117)
+        chosen, pmf = distribution.sample_pmf(rng.next_float32())
+        edge = dr.gather(mi.UInt32, indices, chosen)
+        centre = mi.Point3f(viewpoint)
+        ss = shape.sample_precomputed_silhouette(centre, edge, rng.next_float32(), pmf > 0)
+        ss.pdf *= pmf
+        active = ss.is_valid() & (ss.pdf > 0)
+
+        # Visible from the camera (not occluded by another part of the animal)?
+        towards_camera = mi.SilhouetteSample3f(ss)
+        towards_camera.d = -towards_camera.d
+        test = towards_camera.spawn_ray()
+        test.maxt = dr.norm(centre - test.o) * (1.0 - mi.math.ShadowEpsilon)
+        active &= ~scene.scene.ray_test(test, active)
+
+        # Pixel of the silhouette point, and the pinhole's Jacobian (pixels per unit length squared).
+        local = ss.p - centre
+        inv_z = dr.rcp(local.z)
+        u = camera.focal * local.x * inv_z + 0.5 * camera.width
+        v = camera.focal * local.y * inv_z + 0.5 * camera.height
+        active &= (local.z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+
+        def project_direction(t):
+            return mi.Vector2f(camera.focal * inv_z * (t.x - local.x * inv_z * t.z), camera.focal * inv_z * (t.y - local.y * inv_z * t.z))
+
+        a, c = project_direction(ss.silhouette_d), project_direction(ss.n)
+        jacobian = dr.abs(a.x * c.y - a.y * c.x)
+
+        # Colour and alpha difference of the rays that hit and just miss the silhouette point.
+        frame = dr.full(mi.UInt32, b, samples)
+        ray_bg = ss.spawn_ray()
+        si_bg = scene.scene.ray_intersect(ray_bg, ray_flags=mi.RayFlags.All, coherent=False, active=active)
+        hit_bg = active & si_bg.is_valid()
+        colour_bg = dr.select(hit_bg, _shade(shading, si_bg, frame, lights, hit_bg), mi.Color3f(0.0))
+        pi_fg = dr.zeros(mi.PreliminaryIntersection3f)
+        pi_fg.valid = active
+        pi_fg.t = 1
+        pi_fg.prim_index = ss.prim_index
+        pi_fg.prim_uv = ss.uv
+        pi_fg.shape = ss.shape
+        si_fg = pi_fg.compute_surface_interaction(mi.Ray3f(ss.p - ss.d, ss.d), mi.RayFlags.All, active)
+        colour_fg = _shade(shading, si_fg, frame, lights, active)
+        delta_colour = colour_fg - colour_bg
+        delta_alpha = dr.select(hit_bg, 0.0, 1.0)
+
+        pixel = (b * camera.height + mi.UInt32(dr.floor(v))) * camera.width + mi.UInt32(dr.floor(u))
+        g = [dr.gather(mi.Float, grad, pixel * 4 + k, active) for k in range(4)]
+        weighted_difference = delta_colour.x * g[0] + delta_colour.y * g[1] + delta_colour.z * g[2] + delta_alpha * g[3]
+        scale = jacobian * dr.rcp(ss.pdf) / samples
+
+    si = dr.zeros(mi.SurfaceInteraction3f)
+    si.p = ss.p
+    si.prim_index = ss.prim_index
+    si.uv = ss.uv
+    motion = dr.dot(shape.differential_motion(dr.detach(si), active), ss.n)
+    return dr.sum(dr.select(active, weighted_difference * scale * motion, 0.0))
+
+
+def render_backward(scene, camera: Pinhole, shading: bool, lights: FrameLights | None, grad_image, spp_grad: int, silhouette_samples: int, seed) -> None:
+    """Accumulate d(sum(grad_image * image)) into every gradient-tracking parameter of the scene and lights."""
+    frames = len(scene.shapes)
+    grad = mi.Float(grad_image)
+    total = mi.Float(0.0)
+    if shading and spp_grad > 0:
+        with dr.suspend_grad():
+            ray, frame, pixel = _camera_rays(camera, frames, spp_grad, seed, mi.Point3f(*scene.offsets_jit))
+            g = mi.Color3f(*[dr.gather(mi.Float, grad, pixel * 4 + k) for k in range(3)])
+        si = scene.scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
+        hit = si.is_valid()
+        colour = dr.select(hit, _shade(shading, si, frame, lights, hit), mi.Color3f(0.0))
+        total += dr.sum(dr.dot(colour, g)) / spp_grad
+    if silhouette_samples > 0:
+        for b in range(frames):
+            total += _silhouette_term(scene, b, camera, shading, lights, grad, silhouette_samples, seed)
+    dr.backward(total)

@@ -1,0 +1,174 @@
+"""The two ways the bridge drives Mitsuba, behind one small interface.
+
+* `BatchedBackend` (default, the fast path): all B frames in one
+  `BatchScene` and one wavefront (`ponymitsuba.integrators.batched`).
+* `PerFrameBackend` (the reference): one `TrainingScene` per frame slot,
+  rendered by the registered integrators (`ponymitsuba_silhouette`,
+  `ponymitsuba_shading`) through Mitsuba's own `render` / `render_backward`.
+
+Both take and return numpy arrays; `bridge.py` owns the torch side. A
+backend's scene holds the frames of the last forward pass; `generation`
+tells the backward pass whether they are still there (another forward in
+between overwrites them, and they are then written back first).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ponymitsuba.backend import mitsuba
+
+
+@dataclass
+class FrameArrays:
+    """One batch in camera space, float32 numpy: vertices (B, V, 3), light
+    direction (B, 3), ambient (B,), diffuse (B,), albedo (B, V, 3) or None (mask mode)."""
+
+    vertices: np.ndarray
+    light_direction: np.ndarray
+    ambient: np.ndarray
+    diffuse: np.ndarray
+    albedo: np.ndarray | None
+
+    @property
+    def frames(self) -> int:
+        return int(self.vertices.shape[0])
+
+
+@dataclass
+class FrameGrads:
+    """Gradients of the loss w.r.t. each field of FrameArrays (same shapes)."""
+
+    vertices: np.ndarray
+    light_direction: np.ndarray
+    ambient: np.ndarray
+    diffuse: np.ndarray
+    albedo: np.ndarray | None
+
+    @classmethod
+    def zeros_like(cls, arrays: FrameArrays) -> "FrameGrads":
+        return cls(*(None if a is None else np.zeros_like(a) for a in (arrays.vertices, arrays.light_direction, arrays.ambient, arrays.diffuse, arrays.albedo)))
+
+
+def _opaque_seed(seed: int):
+    """A seed as an opaque JIT variable: a Python int would be baked into the
+    kernels as a literal, so each new seed would compile new kernels."""
+    mi = mitsuba()
+    import drjit as dr
+
+    return dr.opaque(mi.UInt32, int(seed) % (2**32))
+
+
+class PerFrameBackend:
+    """One scene per frame slot; Mitsuba's integrator interface frame by frame."""
+
+    def __init__(self, key, faces: np.ndarray):
+        self.key, self.faces, self.pool = key, faces, []
+
+    def _scenes(self, frames: int) -> list:
+        from ponymitsuba.scenes.training import TrainingScene
+
+        while len(self.pool) < frames:
+            self.pool.append(TrainingScene(self.key, self.faces))
+        return self.pool[:frames]
+
+    def _write(self, scene, arrays: FrameArrays, b: int) -> dict:
+        shading = arrays.albedo is not None
+        light = (arrays.light_direction[b], arrays.ambient[b], arrays.diffuse[b]) if shading else None
+        return scene.set_frame(arrays.vertices[b], light, arrays.albedo[b] if shading else None)
+
+    def forward(self, arrays: FrameArrays, seed: int, spp: int):
+        images, state = [], []
+        for b, scene in enumerate(self._scenes(arrays.frames)):
+            written = self._write(scene, arrays, b)
+            state.append((written, scene.generation))
+            images.append(scene.render(seed=_opaque_seed(seed + 2 * b), spp=spp))
+        return np.stack(images), state
+
+    def backward(self, arrays: FrameArrays, state, grad: np.ndarray, seed: int, spp_grad: int) -> FrameGrads:
+        import drjit as dr
+
+        from ponymitsuba.scenes import training as keys
+
+        out = FrameGrads.zeros_like(arrays)
+        for b, scene in enumerate(self._scenes(arrays.frames)):
+            if not grad[b].any():
+                continue
+            written, generation = state[b]
+            if scene.generation != generation:
+                written = self._write(scene, arrays, b)
+            for value in written.values():
+                dr.clear_grad(value)
+            scene.backward(grad[b], seed=_opaque_seed(seed + 2 * b + 1), spp=spp_grad)
+            out.vertices[b] = np.array(dr.grad(written[keys.KEY_VERTICES])).reshape(-1, 3)
+            if arrays.albedo is not None:
+                out.light_direction[b] = np.array(dr.grad(written[keys.KEY_LIGHT_DIRECTION])).reshape(3)
+                out.ambient[b] = np.array(dr.grad(written[keys.KEY_AMBIENT])).reshape(-1)[0]
+                out.diffuse[b] = np.array(dr.grad(written[keys.KEY_DIFFUSE])).reshape(-1)[0]
+                out.albedo[b] = np.array(dr.grad(written[keys.KEY_ALBEDO])).reshape(-1, 3)
+        return out
+
+
+class BatchedBackend:
+    """Every frame in one scene and one wavefront."""
+
+    def __init__(self, key, faces: np.ndarray):
+        from ponymitsuba.integrators.batched import Pinhole
+
+        self.key, self.faces, self.scenes = key, faces, {}
+        self.camera = Pinhole(key.width, key.height, 0.5 * key.width / math.tan(math.radians(key.fov_deg) / 2.0))
+
+    def _scene(self, frames: int):
+        from ponymitsuba.scenes.batch import BatchScene
+
+        if frames not in self.scenes:
+            self.scenes[frames] = BatchScene(self.faces, self.key.num_vertices, frames, with_albedo=self.key.mode == "shading")
+        return self.scenes[frames]
+
+    def _lights(self, arrays: FrameArrays, grad: bool):
+        mi = mitsuba()
+        import drjit as dr
+
+        from ponymitsuba.integrators.batched import FrameLights
+
+        if arrays.albedo is None:
+            return None
+        lights = FrameLights(mi.Vector3f(arrays.light_direction.T.astype(np.float32)), mi.Float(arrays.ambient.astype(np.float32)), mi.Float(arrays.diffuse.astype(np.float32)))
+        if grad:
+            dr.enable_grad(lights.direction, lights.ambient, lights.diffuse)
+        return lights
+
+    def forward(self, arrays: FrameArrays, seed: int, spp: int):
+        from ponymitsuba.integrators.batched import render_primal
+
+        scene = self._scene(arrays.frames)
+        written = scene.set_frames(arrays.vertices, arrays.albedo, self.camera.half_diagonal_fov)
+        image = render_primal(scene, self.camera, arrays.albedo is not None, self._lights(arrays, False), spp, _opaque_seed(seed))
+        return np.array(image, dtype=np.float32), (written, scene.generation)
+
+    def backward(self, arrays: FrameArrays, state, grad: np.ndarray, seed: int, spp_grad: int) -> FrameGrads:
+        import drjit as dr
+
+        from ponymitsuba.integrators.batched import render_backward
+
+        scene = self._scene(arrays.frames)
+        written, generation = state
+        if scene.generation != generation:
+            written = scene.set_frames(arrays.vertices, arrays.albedo, self.camera.half_diagonal_fov)
+        for value in written["vertices"] + written["albedo"]:
+            dr.clear_grad(value)
+        lights = self._lights(arrays, True)
+        render_backward(scene, self.camera, arrays.albedo is not None, lights, grad.ravel(), spp_grad, self.key.silhouette_samples, _opaque_seed(seed + 1))
+        out = FrameGrads.zeros_like(arrays)
+        for b in range(arrays.frames):
+            out.vertices[b] = np.array(dr.grad(written["vertices"][b])).reshape(-1, 3)
+            if arrays.albedo is not None:
+                out.albedo[b] = np.array(dr.grad(written["albedo"][b])).reshape(-1, 3)
+        if lights is not None:
+            out.light_direction[:] = np.array(dr.grad(lights.direction)).T
+            out.ambient[:] = np.array(dr.grad(lights.ambient))
+            out.diffuse[:] = np.array(dr.grad(lights.diffuse))
+        return out

@@ -1,0 +1,103 @@
+"""One Mitsuba scene holding every frame of a batch: B copies of the mesh, far apart.
+
+The batched renderer (`ponymitsuba.integrators.batched`) traces all frames of
+a clip in one wavefront: one acceleration-structure build, one kernel per
+stage and one backward traversal per step, instead of B of each (per-frame
+fixed costs dominated a 10-frame step). Frame b's mesh, given in its
+camera's space, sits at offset `offsets[b]`, where frame b's pinhole camera
+is; copies are spaced so that no ray of one frame's view frustum can reach
+another frame's copy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ponymitsuba.backend import mitsuba
+
+
+def object_key(frame: int) -> str:
+    return f"object_{frame}"
+
+
+class BatchScene:
+    """B copies of one mesh topology, one per frame.
+
+    Args:
+        faces: (F, 3) vertex indices shared by every frame.
+        num_vertices: V.
+        frames: B.
+        with_albedo: give each copy a ``vertex_albedo`` attribute and smooth
+            vertex normals (the shading model needs both; a mask needs neither).
+    """
+
+    generation: int = 0
+
+    def __init__(self, faces: np.ndarray, num_vertices: int, frames: int, with_albedo: bool):
+        mi = mitsuba()
+        import drjit as dr
+
+        self.frames = frames
+        self.num_vertices = num_vertices
+        self.with_albedo = with_albedo
+        faces_u32 = dr.ravel(mi.Vector3u(np.ascontiguousarray(faces, dtype=np.uint32).T))
+        scene = {"type": "scene"}
+        for b in range(frames):
+            mesh = mi.Mesh(object_key(b), vertex_count=num_vertices, face_count=len(faces), has_vertex_normals=with_albedo)
+            params = mi.traverse(mesh)
+            params["faces"] = faces_u32
+            params["vertex_positions"] = mi.Float(np.zeros(3 * num_vertices, dtype=np.float32))
+            params.update()
+            if with_albedo:
+                mesh.add_attribute("vertex_albedo", 3, mi.Float(np.full(3 * num_vertices, 0.5, dtype=np.float32)))
+            scene[object_key(b)] = mesh
+        self.scene = mi.load_dict(scene)
+        self.shapes = list(self.scene.shapes())
+        order = {shape.id(): shape for shape in self.shapes}
+        self.shapes = [order[object_key(b)] for b in range(frames)]
+        self.params = mi.traverse(self.scene)
+        keys = [f"{object_key(b)}.vertex_positions" for b in range(frames)]
+        if with_albedo:
+            keys += [f"{object_key(b)}.vertex_albedo" for b in range(frames)]
+        self.params.keep(keys)
+        self.offsets = np.zeros((frames, 3))
+
+    @staticmethod
+    def spacing(vertices_cam: np.ndarray, half_diagonal_fov: float) -> float:
+        """Copy spacing such that no frame's frustum reaches a neighbour's copy."""
+        depth = max(float(vertices_cam[..., 2].max()), 1e-3)
+        lateral = float(np.abs(vertices_cam[..., :2]).max())
+        return 2.0 * (depth * math.tan(half_diagonal_fov) + lateral) + 1.0
+
+    def set_frames(self, vertices_cam: np.ndarray, albedo: np.ndarray | None, half_diagonal_fov: float) -> dict:
+        """Write B frames (camera-space vertices (B, V, 3)); returns the grad-tracking variables written.
+
+        Gradient tracking is enabled before the single `params.update()`: a
+        mesh takes part in silhouette sampling only if its positions track
+        gradients when its acceleration structure is built.
+        """
+        mi = mitsuba()
+        import drjit as dr
+
+        spacing = self.spacing(vertices_cam, half_diagonal_fov)
+        cols = math.ceil(math.sqrt(self.frames))
+        self.offsets = np.array([[spacing * (b % cols), spacing * (b // cols), 0.0] for b in range(self.frames)])
+        written = {"vertices": [], "albedo": []}
+        for b in range(self.frames):
+            positions = mi.Float(np.ascontiguousarray(vertices_cam[b] + self.offsets[b], dtype=np.float32).ravel())
+            dr.enable_grad(positions)
+            self.params[f"{object_key(b)}.vertex_positions"] = positions
+            if self.with_albedo and albedo is not None:
+                values = mi.Float(np.ascontiguousarray(albedo[b], dtype=np.float32).ravel())
+                dr.enable_grad(values)
+                self.params[f"{object_key(b)}.vertex_albedo"] = values
+        self.params.update()
+        for b in range(self.frames):
+            written["vertices"].append(self.params[f"{object_key(b)}.vertex_positions"])
+            if self.with_albedo and albedo is not None:
+                written["albedo"].append(self.params[f"{object_key(b)}.vertex_albedo"])
+        self.offsets_jit = [[float(c) for c in column] for column in self.offsets.T]
+        self.generation += 1
+        return written
