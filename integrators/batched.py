@@ -106,23 +106,42 @@ def render_primal(scene, camera: Pinhole, shading: bool, lights: FrameLights | N
         return mi.TensorXf(image, shape=(frames, camera.height, camera.width, 4))
 
 
-def _silhouette_term(scene, b: int, camera: Pinhole, shading: bool, lights, grad: mi.Float, samples: int, seed) -> mi.Float:
-    """Sum over frame b's silhouette samples of d(image)/d(params) . grad, attached to the parameters."""
-    shape = scene.shapes[b]
-    offset = scene.offsets[b]
-    viewpoint = mi.ScalarPoint3f(*[float(c) for c in offset])
+def _silhouette_term(scene, camera: Pinhole, shading: bool, lights, grad: mi.Float, samples: int, seed) -> mi.Float:
+    """Sum over all frames' silhouette samples of d(image)/d(params) . grad, attached to the parameters.
+
+    Each frame gets `samples` samples from its own silhouette distribution;
+    all frames are sampled, traced and shaded in one vectorised pass (the
+    shapes are dispatched per lane), so the tracing cost is paid once.
+    """
+    frames = len(scene.shapes)
     with dr.suspend_grad():
-        indices, weights = shape.precompute_silhouette(viewpoint)
-        if dr.width(weights) == 0:
+        # Each frame's silhouette edges, concatenated; frame b owns one segment of the global CDF.
+        edge_lists, weight_lists, totals = [], [], []
+        for b, shape in enumerate(scene.shapes):
+            viewpoint = mi.ScalarPoint3f(*[float(c) for c in scene.offsets[b]])
+            indices, weights = shape.precompute_silhouette(viewpoint)
+            edge_lists.append(indices)
+            weight_lists.append(weights)
+            totals.append(float(dr.sum(weights)[0]) if dr.width(weights) else 0.0)
+        if sum(totals) <= 0.0:
             return mi.Float(0.0)
-        distribution = mi.DiscreteDistribution(weights)
-        rng = _rng(samples, seed + 2 * b, dr.arange(mi.UInt32, samples) + 0x5117)
-        chosen, pmf = distribution.sample_pmf(rng.next_float32())
-        edge = dr.gather(mi.UInt32, indices, chosen)
-        centre = mi.Point3f(viewpoint)
-        ss = shape.sample_precomputed_silhouette(centre, edge, rng.next_float32(), pmf > 0)
+        distribution = mi.DiscreteDistribution(dr.concat(weight_lists) if frames > 1 else weight_lists[0])
+        all_edges = dr.concat(edge_lists) if frames > 1 else edge_lists[0]
+        starts = [sum(totals[:b]) for b in range(frames)]
+
+        lane = dr.arange(mi.UInt32, frames * samples)
+        frame = lane // samples
+        rng = _rng(frames * samples, seed + 2 * frame, lane % samples + 0x5117)
+        start = dr.gather(mi.Float, mi.Float(starts), frame)
+        total = dr.gather(mi.Float, mi.Float(totals), frame)
+        chosen, global_pmf = distribution.sample_pmf((start + rng.next_float32() * total) / sum(totals))
+        pmf = global_pmf * (sum(totals) / dr.maximum(total, 1e-30))  # within frame b's distribution
+        edge = dr.gather(mi.UInt32, all_edges, chosen)
+        centre = dr.gather(mi.Point3f, mi.Point3f(*scene.offsets_jit), frame)
+        shape = dr.gather(mi.ShapePtr, mi.ShapePtr(scene.shapes), frame)
+        ss = shape.sample_precomputed_silhouette(centre, edge, rng.next_float32(), (pmf > 0) & (total > 0))
         ss.pdf *= pmf
-        active = ss.is_valid() & (ss.pdf > 0)
+        active = ss.is_valid() & (ss.pdf > 0) & (total > 0)
 
         # Visible from the camera (not occluded by another part of the animal)?
         towards_camera = mi.SilhouetteSample3f(ss)
@@ -145,7 +164,6 @@ def _silhouette_term(scene, b: int, camera: Pinhole, shading: bool, lights, grad
         jacobian = dr.abs(a.x * c.y - a.y * c.x)
 
         # Colour and alpha difference of the rays that hit and just miss the silhouette point.
-        frame = dr.full(mi.UInt32, b, samples)
         ray_bg = ss.spawn_ray()
         si_bg = scene.scene.ray_intersect(ray_bg, ray_flags=mi.RayFlags.All, coherent=False, active=active)
         hit_bg = active & si_bg.is_valid()
@@ -161,7 +179,7 @@ def _silhouette_term(scene, b: int, camera: Pinhole, shading: bool, lights, grad
         delta_colour = colour_fg - colour_bg
         delta_alpha = dr.select(hit_bg, 0.0, 1.0)
 
-        pixel = (b * camera.height + mi.UInt32(dr.floor(v))) * camera.width + mi.UInt32(dr.floor(u))
+        pixel = (frame * camera.height + mi.UInt32(dr.floor(v))) * camera.width + mi.UInt32(dr.floor(u))
         g = [dr.gather(mi.Float, grad, pixel * 4 + k, active) for k in range(4)]
         weighted_difference = delta_colour.x * g[0] + delta_colour.y * g[1] + delta_colour.z * g[2] + delta_alpha * g[3]
         scale = jacobian * dr.rcp(ss.pdf) / samples
@@ -170,7 +188,7 @@ def _silhouette_term(scene, b: int, camera: Pinhole, shading: bool, lights, grad
     si.p = ss.p
     si.prim_index = ss.prim_index
     si.uv = ss.uv
-    motion = dr.dot(shape.differential_motion(dr.detach(si), active), ss.n)
+    motion = dr.dot(ss.shape.differential_motion(dr.detach(si), active), ss.n)
     return dr.sum(dr.select(active, weighted_difference * scale * motion, 0.0))
 
 
@@ -188,6 +206,5 @@ def render_backward(scene, camera: Pinhole, shading: bool, lights: FrameLights |
         colour = dr.select(hit, _shade(shading, si, frame, lights, hit), mi.Color3f(0.0))
         total += dr.sum(dr.dot(colour, g)) / spp_grad
     if silhouette_samples > 0:
-        for b in range(frames):
-            total += _silhouette_term(scene, b, camera, shading, lights, grad, silhouette_samples, seed)
+        total += _silhouette_term(scene, camera, shading, lights, grad, silhouette_samples, seed)
     dr.backward(total)
