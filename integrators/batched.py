@@ -64,7 +64,7 @@ def _rng(count: int, seed, stream: mi.UInt32) -> mi.PCG32:
     return mi.PCG32(count, initstate=initstate, initseq=mi.UInt64(stream))
 
 
-def _camera_rays(camera: Pinhole, frames: int, spp: int, seed, offsets: mi.Point3f):
+def camera_rays(camera: Pinhole, frames: int, spp: int, seed, offsets: mi.Point3f):
     """Jittered rays for every (frame, pixel, sample); returns (ray, frame, pixel index)."""
     per_frame = camera.width * camera.height * spp
     index = dr.arange(mi.UInt32, frames * per_frame)
@@ -94,7 +94,7 @@ def render_primal(scene, camera: Pinhole, shading: bool, lights: FrameLights | N
     """(B, H, W, 4) images: premultiplied colour, coverage in alpha."""
     frames = len(scene.shapes)
     with dr.suspend_grad():
-        ray, frame, pixel = _camera_rays(camera, frames, spp, seed, mi.Point3f(*scene.offsets_jit))
+        ray, frame, pixel = camera_rays(camera, frames, spp, seed, mi.Point3f(*scene.offsets_jit))
         si = scene.scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
         hit = si.is_valid()
         colour = dr.select(hit, _shade(shading, si, frame, lights, hit), mi.Color3f(0.0))
@@ -199,7 +199,7 @@ def render_backward(scene, camera: Pinhole, shading: bool, lights: FrameLights |
     total = mi.Float(0.0)
     if shading and spp_grad > 0:
         with dr.suspend_grad():
-            ray, frame, pixel = _camera_rays(camera, frames, spp_grad, seed, mi.Point3f(*scene.offsets_jit))
+            ray, frame, pixel = camera_rays(camera, frames, spp_grad, seed, mi.Point3f(*scene.offsets_jit))
             g = mi.Color3f(*[dr.gather(mi.Float, grad, pixel * 4 + k) for k in range(3)])
         si = scene.scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
         hit = si.is_valid()

@@ -35,6 +35,7 @@ class SceneKey:
     height: int
     fov_deg: float
     silhouette_samples: int
+    pbr: object = None  # PbrOptions for mode "pbr"
 
 
 class TrainingScene:

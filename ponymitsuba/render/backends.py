@@ -69,10 +69,14 @@ class PerFrameBackend:
         self.key, self.faces, self.pool = key, faces, []
 
     def _scenes(self, frames: int) -> list:
+        from ponymitsuba.scenes.pbr import PbrScene
         from ponymitsuba.scenes.training import TrainingScene
 
         while len(self.pool) < frames:
-            self.pool.append(TrainingScene(self.key, self.faces))
+            if self.key.mode == "pbr":
+                self.pool.append(PbrScene(self.key, self.faces, self.key.pbr))
+            else:
+                self.pool.append(TrainingScene(self.key, self.faces))
         return self.pool[:frames]
 
     def _write(self, scene, arrays: FrameArrays, b: int) -> dict:
@@ -104,7 +108,9 @@ class PerFrameBackend:
                 dr.clear_grad(value)
             scene.backward(grad[b], seed=_opaque_seed(seed + 2 * b + 1), spp=spp_grad)
             out.vertices[b] = np.array(dr.grad(written[keys.KEY_VERTICES])).reshape(-1, 3)
-            if arrays.albedo is not None:
+            if self.key.mode == "pbr":
+                out.albedo[b] = np.array(dr.grad(written[keys.KEY_ALBEDO])).reshape(-1, 3)
+            elif arrays.albedo is not None:
                 out.light_direction[b] = np.array(dr.grad(written[keys.KEY_LIGHT_DIRECTION])).reshape(3)
                 out.ambient[b] = np.array(dr.grad(written[keys.KEY_AMBIENT])).reshape(-1)[0]
                 out.diffuse[b] = np.array(dr.grad(written[keys.KEY_DIFFUSE])).reshape(-1)[0]

@@ -21,9 +21,10 @@ import numpy as np
 import torch
 
 from ponymitsuba.errors import InputError
+from ponymitsuba.scenes.pbr import PbrOptions
 from ponymitsuba.scenes.camera import DEFAULT_FOV_DEG
 
-MODES = ("mask", "shading")
+MODES = ("mask", "shading", "pbr")
 ENGINES = ("batched", "per_frame")
 
 
@@ -35,8 +36,12 @@ class RenderSettings:
         width: image width in pixels.
         height: image height in pixels.
         fov_deg: horizontal field of view of every camera.
-        mode: "mask" (alpha only; colour channels equal the mask) or "shading"
-            (mask in alpha plus Lambertian colour, one pass).
+        mode: "mask" (alpha only; colour channels equal the mask), "shading"
+            (mask in alpha plus Lambertian colour, one pass) or "pbr" (path
+            traced with shadows and an environment light by Mitsuba's own
+            projective integrators, see `pbr`; per-frame engine only, light
+            parameters not differentiated).
+        pbr: options of the "pbr" mode.
         spp: samples per pixel of the primal image.
         spp_grad: samples per pixel of the interior (continuous) derivative.
         silhouette_samples: silhouette samples per frame for the visibility
@@ -57,6 +62,7 @@ class RenderSettings:
     silhouette_samples: int = 4096
     seed: int | None = None
     engine: str = "batched"
+    pbr: PbrOptions = field(default_factory=PbrOptions)
 
     def validate(self) -> None:
         if self.engine not in ENGINES:
@@ -69,6 +75,8 @@ class RenderSettings:
             raise InputError(f"spp and spp_grad must be positive, got {self.spp} and {self.spp_grad}")
         if self.silhouette_samples < 0:
             raise InputError(f"silhouette_samples must be >= 0, got {self.silhouette_samples}")
+        if self.mode == "pbr":
+            self.pbr.validate()
 
 
 @dataclass
@@ -156,13 +164,16 @@ def _backend_for(settings: RenderSettings, faces: torch.Tensor, num_vertices: in
         height=int(settings.height),
         fov_deg=float(settings.fov_deg),
         silhouette_samples=int(settings.silhouette_samples),
+        pbr=settings.pbr if settings.mode == "pbr" else None,
     )
-    cache_key = (settings.engine, key)
+    # The batched engine implements the closed-form models; pbr runs frame by frame.
+    engine = "per_frame" if settings.mode == "pbr" else settings.engine
+    cache_key = (engine, key)
     backend = _backend_cache.get(cache_key)
     if backend is None:
         if len(_backend_cache) >= 4:  # a few configurations in flight (e.g. train and eval resolutions)
             _backend_cache.pop(next(iter(_backend_cache)))
-        backend = _backend_cache[cache_key] = (BatchedBackend if settings.engine == "batched" else PerFrameBackend)(key, faces_np)
+        backend = _backend_cache[cache_key] = (BatchedBackend if engine == "batched" else PerFrameBackend)(key, faces_np)
     return backend
 
 
@@ -177,7 +188,7 @@ class _MitsubaRender(torch.autograd.Function):
         def np32(t):
             return t.detach().cpu().numpy().astype(np.float32)
 
-        shading = settings.mode == "shading"
+        shading = settings.mode in ("shading", "pbr")
         arrays = FrameArrays(np32(vertices_cam), np32(light_dir_cam), np32(ambient), np32(diffuse), np32(albedo) if shading else None)
         images, state = backend.forward(arrays, seed, settings.spp)
         ctx.backend, ctx.settings, ctx.seed, ctx.arrays, ctx.state = backend, settings, seed, arrays, state
@@ -230,6 +241,8 @@ def render(
     translation = world_to_camera[:, :3, 3].to(dtype)  # [B, 3]
     vertices_cam = vertices @ rotation.transpose(1, 2) + translation[:, None, :]  # [B, V, 3]
     direction, ambient, diffuse = _lights_tensors(lights, batch, dtype)
+    if settings.mode == "pbr" and any(t.requires_grad for t in (direction, ambient, diffuse)):
+        raise InputError("pbr mode does not differentiate light parameters: detach them, or use mode='shading'")
     direction = direction / direction.norm(dim=-1, keepdim=True)
     light_dir_cam = (rotation @ direction[:, :, None])[..., 0]  # [B, 3]
     if albedo is None:
