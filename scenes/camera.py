@@ -100,3 +100,24 @@ class Camera:
         points = np.asarray(points, dtype=np.float64)
         homo = np.concatenate([points, np.ones(points.shape[:-1] + (1,))], axis=-1) @ self.projection().T
         return homo[..., :2] / homo[..., 2:3]
+
+
+def training_cameras(root_rotation, root_translation, distance: float = DEFAULT_DISTANCE):
+    """[B, 4, 4] torch world-to-camera matrices of the SPEC training rig, differentiable.
+
+    The camera is the SPEC default (distance 10 on +z looking at the origin,
+    y up); the per-frame root pose xi_1 (axis-angle [B, 3], translation
+    [B, 3]) moves the animal in front of it: x_cam = C (R x + t).
+    """
+    import torch
+
+    from ponymitsuba.rig.rotations import axis_angle_to_matrix
+
+    rotation = axis_angle_to_matrix(root_rotation)  # [B, 3, 3]
+    batch = rotation.shape[:-2]
+    pose = torch.zeros(batch + (4, 4), dtype=rotation.dtype, device=rotation.device)
+    pose[..., :3, :3] = rotation
+    pose[..., :3, 3] = root_translation
+    pose[..., 3, 3] = 1.0
+    camera = torch.as_tensor(look_at((0.0, 0.0, distance)), dtype=rotation.dtype, device=rotation.device)
+    return camera @ pose

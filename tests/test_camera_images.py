@@ -53,3 +53,19 @@ def test_projection_matches_mitsuba_render():
     d = np.linalg.norm((cam.world_to_camera @ np.append(centre, 1.0))[:3])
     disc = math.pi * (cam.focal_px / math.sqrt(d * d - 1.0)) ** 2
     assert abs(mask.sum() / disc - 1.0) < 0.02
+
+
+def test_training_cameras_compose_root_pose_with_spec_camera():
+    import torch
+
+    from ponymitsuba.scenes.camera import training_cameras
+
+    rot = torch.tensor([[0.0, math.pi / 2, 0.0]], requires_grad=True)
+    trans = torch.tensor([[0.5, 0.0, 0.0]], requires_grad=True)
+    w2c = training_cameras(rot, trans)
+    # Identity pose -> the SPEC camera; a point on +x turned 90 degrees about y goes to -z (away from the camera).
+    assert torch.allclose(training_cameras(torch.zeros(1, 3), torch.zeros(1, 3))[0].double(), torch.tensor(Camera().world_to_camera))
+    p = w2c[0] @ torch.tensor([1.0, 0.0, 0.0, 1.0])
+    assert torch.allclose(p[:3], torch.tensor([0.5, 0.0, 11.0]), atol=1e-6)  # seen from +z, world +x is on the right
+    p[2].backward()
+    assert rot.grad.abs().sum() > 0 and trans.grad is not None
