@@ -10,8 +10,11 @@ ponymitsuba_silhouette    soft mask, silhouette derivative only
 ponymitsuba_shading       mask (alpha) + Lambertian colour, one pass
 ========================  ==================================================
 
-The physically based option uses Mitsuba's own ``prb_projective`` /
-``direct_projective`` (see `ponymitsuba.scenes.builder`).
+`batched` is not a registered integrator: it traces every frame of a clip
+in one wavefront with the same shading model and silhouette estimator (the
+bridge's fast path); the registered integrators are its reference. The
+physically based option uses Mitsuba's own ``prb_projective`` /
+``direct_projective`` (see `ponymitsuba.scenes.pbr`).
 """
 
 from ponymitsuba.backend import mitsuba as _mitsuba
