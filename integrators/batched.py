@@ -94,15 +94,16 @@ def render_primal(scene, camera: Pinhole, shading: bool, lights: FrameLights | N
     """(B, H, W, 4) images: premultiplied colour, coverage in alpha."""
     frames = len(scene.shapes)
     with dr.suspend_grad():
-        ray, frame, pixel = camera_rays(camera, frames, spp, seed, mi.Point3f(*scene.offsets_jit))
+        ray, frame, _ = camera_rays(camera, frames, spp, seed, mi.Point3f(*scene.offsets_jit))
         si = scene.scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
         hit = si.is_valid()
         colour = dr.select(hit, _shade(shading, si, frame, lights, hit), mi.Color3f(0.0))
-        image = dr.zeros(mi.Float, frames * camera.width * camera.height * 4)
+        # A pixel's samples are contiguous: block sums are exact pixel means in a
+        # fixed order (atomic scatter-adds are not, and would break byte-identical reruns).
         weight = 1.0 / spp
-        for c in range(3):
-            dr.scatter_add(image, colour[c] * weight, pixel * 4 + c)
-        dr.scatter_add(image, dr.select(hit, weight, 0.0), pixel * 4 + 3)
+        channels = [dr.block_sum(colour[c] * weight, spp) for c in range(3)]
+        channels.append(dr.block_sum(dr.select(hit, weight, 0.0), spp))
+        image = dr.ravel(mi.Vector4f(*channels))
         return mi.TensorXf(image, shape=(frames, camera.height, camera.width, 4))
 
 

@@ -4,6 +4,7 @@ Subcommands:
     ponymitsuba demo [--out DIR]            built-in animal -> rig -> pose -> one Mitsuba frame
     ponymitsuba mesh clean IN OUT           clean a mesh with pymeshlab, print the report
     ponymitsuba mesh rig IN OUT             clean + rig; writes mesh, skeleton + weights, picture
+    ponymitsuba render turntable [MESH] --out DIR   N views: EXR (RGBA, depth, normals), PNG, masks, transforms.json
     ponymitsuba bench render [--json]       renderer benchmark (ratios against a baseline in the same run)
 """
 
@@ -25,6 +26,13 @@ def _add_clean_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-normalise", action="store_true", help="keep the input's frame and scale")
 
 
+def _add_job_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--shard", default=None, metavar="I/N", help="render part I of N (items i with i %% N == I)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (Python multiprocessing)")
+    parser.add_argument("--overwrite", action="store_true", help="replace another job's files in --out")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ponymitsuba", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -35,6 +43,32 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--resolution", type=int, default=256)
     demo.add_argument("--spp", type=int, default=64)
     demo.set_defaults(func=_run_demo)
+
+    render = sub.add_parser("render", help="render datasets").add_subparsers(dest="render_command", required=True)
+    turntable = render.add_parser("turntable", help="N views of one animal on an orbit (EXR + PNG + masks + transforms.json)")
+    turntable.add_argument("mesh", nargs="?", default=None, help="mesh file (default: the built-in animal)")
+    turntable.add_argument("--out", required=True, help="output folder")
+    turntable.add_argument("--builtin-seed", type=int, default=0, help="seed of the built-in animal when no mesh is given")
+    turntable.add_argument("--up", default="+y", help="the mesh's up axis")
+    turntable.add_argument("--forward", default="+z", help="the mesh's head direction")
+    turntable.add_argument("--pose", default=None, help="motion JSON (bone rotations per frame); one frame is used")
+    turntable.add_argument("--pose-frame", type=int, default=0)
+    turntable.add_argument("--views", type=int, default=12, help="azimuth steps per elevation (default 12)")
+    turntable.add_argument("--elevations", type=float, nargs="+", default=[15.0], help="elevations in degrees (default 15)")
+    turntable.add_argument("--radius", type=float, default=10.0)
+    turntable.add_argument("--fov", type=float, default=25.0, help="horizontal field of view, degrees")
+    turntable.add_argument("--resolution", type=int, default=256)
+    turntable.add_argument("--spp", type=int, default=64)
+    turntable.add_argument("--integrator", choices=("shading", "path"), default="shading", help="fast Lambertian, or path traced (Mitsuba prb_projective)")
+    turntable.add_argument("--light", type=float, nargs=3, default=[0.4, 0.8, 0.5], metavar=("X", "Y", "Z"), help="direction towards the light")
+    turntable.add_argument("--ambient", type=float, default=0.3)
+    turntable.add_argument("--diffuse", type=float, default=0.7)
+    turntable.add_argument("--envmap", default=None, help="EXR/HDR environment map (path integrator)")
+    turntable.add_argument("--albedo", type=float, nargs=3, default=[0.55, 0.4, 0.28])
+    turntable.add_argument("--background", type=float, nargs=3, default=None, help="linear RGB behind the animal in the PNGs (default transparent)")
+    turntable.add_argument("--seed", type=int, default=0)
+    _add_job_options(turntable)
+    turntable.set_defaults(func=_run_turntable)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     from ponymitsuba.bench import render as bench_render
@@ -96,6 +130,22 @@ def _run_mesh_rig(args) -> int:
     print(describe_skeleton(instance.skeleton))
     for path in paths:
         print(f"wrote {path}")
+    return 0
+
+
+def _run_turntable(args) -> int:
+    from ponymitsuba.dataset.jobs import Shard
+    from ponymitsuba.dataset.turntable import TurntableConfig, run_turntable
+
+    cfg = TurntableConfig(
+        mesh=args.mesh, builtin_seed=args.builtin_seed, up=args.up, forward=args.forward, pose=args.pose, pose_frame=args.pose_frame,
+        azimuth_steps=args.views, elevations=list(args.elevations), radius=args.radius, fov_deg=args.fov, resolution=args.resolution,
+        spp=args.spp, integrator=args.integrator, light_direction=list(args.light), ambient=args.ambient, diffuse=args.diffuse,
+        envmap=args.envmap, albedo=list(args.albedo), background=None if args.background is None else list(args.background), seed=args.seed,
+    )
+    summary = run_turntable(cfg, args.out, Shard.parse(args.shard), args.workers, args.overwrite, show_progress=not args.quiet)
+    rate = summary["rendered"] / summary["seconds"] if summary["seconds"] > 0 and summary["rendered"] else 0.0
+    print(f"turntable: rendered {summary['rendered']} view(s), {summary['skipped']} already done, {rate:.2f} frames/s -> {args.out}")
     return 0
 
 

@@ -112,6 +112,12 @@ def prepare_instance(
     return Instance(mesh, skeleton, weights, skinning, input_mesh, similarity, cleaned)
 
 
+def load_normalised_clean(source: str | os.PathLike, options: CleanOptions | None = None, *, up: str = "+y", forward: str = "+z") -> TriMesh:
+    """A mesh (path or 'builtin[:SEED]') cleaned and in the SPEC frame, without rigging it."""
+    mesh, _ = _normalise(_load_source(source), up, forward)
+    return clean_mesh(mesh, options).mesh
+
+
 def _normalise(mesh: TriMesh, up: str, forward: str):
     return normalise(mesh, up=up, forward=forward)
 

@@ -61,6 +61,7 @@ class BatchScene:
         keys = [f"{object_key(b)}.vertex_positions" for b in range(frames)]
         if with_albedo:
             keys += [f"{object_key(b)}.vertex_albedo" for b in range(frames)]
+            keys += [f"{object_key(b)}.vertex_normals" for b in range(frames)]
         self.params.keep(keys)
         self.offsets = np.zeros((frames, 3))
 
@@ -71,7 +72,7 @@ class BatchScene:
         lateral = float(np.abs(vertices_cam[..., :2]).max())
         return 2.0 * (depth * math.tan(half_diagonal_fov) + lateral) + 1.0
 
-    def set_frames(self, vertices_cam: np.ndarray, albedo: np.ndarray | None, half_diagonal_fov: float) -> dict:
+    def set_frames(self, vertices_cam: np.ndarray, albedo: np.ndarray | None, half_diagonal_fov: float, normals: np.ndarray | None = None) -> dict:
         """Write B frames (camera-space vertices (B, V, 3)); returns the grad-tracking variables written.
 
         Gradient tracking is enabled before the single `params.update()`: a
@@ -93,6 +94,8 @@ class BatchScene:
                 values = mi.Float(np.ascontiguousarray(albedo[b], dtype=np.float32).ravel())
                 dr.enable_grad(values)
                 self.params[f"{object_key(b)}.vertex_albedo"] = values
+            if self.with_albedo and normals is not None:  # kept by Mitsuba instead of recomputed
+                self.params[f"{object_key(b)}.vertex_normals"] = mi.Float(np.ascontiguousarray(normals[b], dtype=np.float32).ravel())
         self.params.update()
         for b in range(self.frames):
             written["vertices"].append(self.params[f"{object_key(b)}.vertex_positions"])

@@ -134,14 +134,14 @@ class PbrScene:
         self.integrator = self.scene.integrator()
         self.integrator.sample_border_warning = False
         self.params = mi.traverse(self.scene)
-        keep = [KEY_VERTICES, KEY_ALBEDO]
+        keep = [KEY_VERTICES, KEY_ALBEDO, "object.vertex_normals"]
         if options.sun:
             keep += ["sun.to_world", "sun.irradiance.value"]
         if options.envmap is None:
             keep += ["sky.radiance.value"]
         self.params.keep(keep)
 
-    def set_frame(self, vertices: np.ndarray, light=None, albedo: np.ndarray | None = None, grad: bool = True) -> dict:
+    def set_frame(self, vertices: np.ndarray, light=None, albedo: np.ndarray | None = None, grad: bool = True, normals: np.ndarray | None = None) -> dict:
         mi = mitsuba()
         import drjit as dr
 
@@ -152,6 +152,8 @@ class PbrScene:
             if grad:
                 dr.enable_grad(value)
             self.params[key] = value
+        if normals is not None:  # written with the positions, Mitsuba keeps them instead of recomputing
+            self.params["object.vertex_normals"] = mi.Float(np.ascontiguousarray(normals, dtype=np.float32).ravel())
         if light is not None:
             direction, ambient, diffuse = light
             if self.options.sun:
@@ -181,10 +183,9 @@ class PbrScene:
         fov_x = float(mi.traverse(self.scene.sensors()[0])["x_fov"][0])
         camera = Pinhole(width, height, 0.5 * width / np.tan(np.radians(fov_x) / 2.0))
         with dr.suspend_grad():
-            ray, _, pixel = camera_rays(camera, 1, spp, seed, mi.Point3f(0.0))
+            ray, _, _ = camera_rays(camera, 1, spp, seed, mi.Point3f(0.0))
             hit = self.scene.ray_intersect(ray, ray_flags=mi.RayFlags.Minimal, coherent=True).is_valid()
-            coverage = dr.zeros(mi.Float, width * height)
-            dr.scatter_add(coverage, dr.select(hit, 1.0 / spp, 0.0), pixel)
+            coverage = dr.block_sum(dr.select(hit, 1.0 / spp, 0.0), spp)  # a pixel's samples are contiguous
             return np.array(coverage, dtype=np.float32).reshape(height, width)
 
     def backward(self, grad_image: np.ndarray, seed, spp: int) -> None:

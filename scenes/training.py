@@ -92,10 +92,10 @@ class TrainingScene:
         )
         self.integrator = self.scene.integrator()
         self.params = mi.traverse(self.scene)
-        keep = [KEY_VERTICES] + ([KEY_ALBEDO, KEY_LIGHT_DIRECTION, KEY_AMBIENT, KEY_DIFFUSE] if self.mode == "shading" else [])
+        keep = [KEY_VERTICES, "object.vertex_normals"] + ([KEY_ALBEDO, KEY_LIGHT_DIRECTION, KEY_AMBIENT, KEY_DIFFUSE] if self.mode == "shading" else [])
         self.params.keep(keep)
 
-    def set_frame(self, vertices: np.ndarray, light=None, albedo: np.ndarray | None = None, grad: bool = True) -> dict:
+    def set_frame(self, vertices: np.ndarray, light=None, albedo: np.ndarray | None = None, grad: bool = True, normals: np.ndarray | None = None) -> dict:
         """Write one frame into the scene; with `grad`, the written variables track gradients.
 
         Gradient tracking is on by default and costs nothing in a primal
@@ -122,6 +122,8 @@ class TrainingScene:
             if grad:
                 dr.enable_grad(value)
             self.params[key] = value
+        if normals is not None:  # written with the positions, Mitsuba keeps them instead of recomputing
+            self.params["object.vertex_normals"] = mi.Float(np.ascontiguousarray(normals, dtype=np.float32).ravel())
         self.params.update()
         self.generation += 1
         return {key: self.params[key] for key in written}

@@ -35,3 +35,24 @@ class TriMesh:
 
     def copy(self) -> "TriMesh":
         return TriMesh(self.vertices.copy(), self.faces.copy(), self.name)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit normals, each face's normal weighted by its angle at the vertex.
+
+    Sums run in a fixed order (numpy, float64), so the result is identical
+    from run to run, unlike a multi-threaded atomic accumulation.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    corners = v[f]  # (F, 3, 3)
+    face_n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-30)
+    out = np.zeros_like(v)
+    for k in range(3):
+        a = corners[:, (k + 1) % 3] - corners[:, k]
+        b = corners[:, (k + 2) % 3] - corners[:, k]
+        cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-30)
+        angle = np.arccos(np.clip(cos, -1.0, 1.0))
+        np.add.at(out, f[:, k], face_n * angle[:, None])
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-30)

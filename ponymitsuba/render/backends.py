@@ -32,6 +32,7 @@ class FrameArrays:
     ambient: np.ndarray
     diffuse: np.ndarray
     albedo: np.ndarray | None
+    normals: np.ndarray | None = None  # (B, V, 3) host-computed normals (deterministic renders)
 
     @property
     def frames(self) -> int:
@@ -82,7 +83,8 @@ class PerFrameBackend:
     def _write(self, scene, arrays: FrameArrays, b: int) -> dict:
         shading = arrays.albedo is not None
         light = (arrays.light_direction[b], arrays.ambient[b], arrays.diffuse[b]) if shading else None
-        return scene.set_frame(arrays.vertices[b], light, arrays.albedo[b] if shading else None)
+        normals = None if arrays.normals is None else arrays.normals[b]
+        return scene.set_frame(arrays.vertices[b], light, arrays.albedo[b] if shading else None, normals=normals)
 
     def forward(self, arrays: FrameArrays, seed: int, spp: int):
         images, state = [], []
@@ -151,7 +153,7 @@ class BatchedBackend:
         from ponymitsuba.integrators.batched import render_primal
 
         scene = self._scene(arrays.frames)
-        written = scene.set_frames(arrays.vertices, arrays.albedo, self.camera.half_diagonal_fov)
+        written = scene.set_frames(arrays.vertices, arrays.albedo, self.camera.half_diagonal_fov, arrays.normals)
         image = render_primal(scene, self.camera, arrays.albedo is not None, self._lights(arrays, False), spp, _opaque_seed(seed))
         return np.array(image, dtype=np.float32), (written, scene.generation)
 
@@ -163,7 +165,7 @@ class BatchedBackend:
         scene = self._scene(arrays.frames)
         written, generation = state
         if scene.generation != generation:
-            written = scene.set_frames(arrays.vertices, arrays.albedo, self.camera.half_diagonal_fov)
+            written = scene.set_frames(arrays.vertices, arrays.albedo, self.camera.half_diagonal_fov, arrays.normals)
         for value in written["vertices"] + written["albedo"]:
             dr.clear_grad(value)
         lights = self._lights(arrays, True)

@@ -42,6 +42,10 @@ class RenderSettings:
             projective integrators, see `pbr`; per-frame engine only, light
             parameters not differentiated).
         pbr: options of the "pbr" mode.
+        deterministic: compute smooth vertex normals on the host in a fixed
+            order instead of Mitsuba's multi-threaded accumulation, so that a
+            rerun gives identical bytes (datasets, sharding). Normals then
+            carry no gradient: for rendering, not for training.
         spp: samples per pixel of the primal image.
         spp_grad: samples per pixel of the interior (continuous) derivative.
         silhouette_samples: silhouette samples per frame for the visibility
@@ -63,6 +67,7 @@ class RenderSettings:
     seed: int | None = None
     engine: str = "batched"
     pbr: PbrOptions = field(default_factory=PbrOptions)
+    deterministic: bool = False
 
     def validate(self) -> None:
         if self.engine not in ENGINES:
@@ -190,6 +195,11 @@ class _MitsubaRender(torch.autograd.Function):
 
         shading = settings.mode in ("shading", "pbr")
         arrays = FrameArrays(np32(vertices_cam), np32(light_dir_cam), np32(ambient), np32(diffuse), np32(albedo) if shading else None)
+        if shading and settings.deterministic:
+            from ponymitsuba.mesh.types import vertex_normals
+
+            faces_np = backend.faces
+            arrays.normals = np.stack([vertex_normals(v, faces_np) for v in arrays.vertices]).astype(np.float32)
         images, state = backend.forward(arrays, seed, settings.spp)
         ctx.backend, ctx.settings, ctx.seed, ctx.arrays, ctx.state = backend, settings, seed, arrays, state
         ctx.dtype, ctx.device = vertices_cam.dtype, vertices_cam.device

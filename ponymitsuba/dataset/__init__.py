@@ -1,0 +1,1 @@
+"""Rendered datasets: turntables and articulated videos with ground truth."""
