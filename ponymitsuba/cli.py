@@ -5,6 +5,8 @@ Subcommands:
     ponymitsuba mesh clean IN OUT           clean a mesh with pymeshlab, print the report
     ponymitsuba mesh rig IN OUT             clean + rig; writes mesh, skeleton + weights, picture
     ponymitsuba render turntable [MESH] --out DIR   N views: EXR (RGBA, depth, normals), PNG, masks, transforms.json
+    ponymitsuba render video --out DIR      one articulated clip (gait, motion file or mesh sequence) + ground truth
+    ponymitsuba render dataset --out DIR    a training set of clips (--clips N --frames T)
     ponymitsuba bench render [--json]       renderer benchmark (ratios against a baseline in the same run)
 """
 
@@ -69,6 +71,35 @@ def build_parser() -> argparse.ArgumentParser:
     turntable.add_argument("--seed", type=int, default=0)
     _add_job_options(turntable)
     turntable.set_defaults(func=_run_turntable)
+
+    video = render.add_parser("video", help="one articulated clip in the SPEC video layout, with ground truth")
+    video.add_argument("--out", required=True, help="clip folder")
+    video.add_argument("--source", choices=("gait", "motion", "mesh_sequence"), default="gait")
+    video.add_argument("--gait", default="random", help="walk, trot, gallop, eat, jump, idle or random")
+    video.add_argument("--motion", default=None, help="motion JSON (source motion)")
+    video.add_argument("--sequence", default=None, help="npz mesh sequence with vertices (T, V, 3) and faces (source mesh_sequence)")
+    video.add_argument("--start", type=int, default=0, help="first frame of the motion or sequence")
+    video.add_argument("--mesh", default=None, help="mesh to animate (default: the built-in animal, proportions from the seed)")
+    video.add_argument("--frames", type=int, default=10)
+    video.add_argument("--resolution", type=int, default=256)
+    video.add_argument("--spp", type=int, default=16)
+    video.add_argument("--seed", type=int, default=0, help="draws camera, light, albedo, background, proportions, gait parameters")
+    video.add_argument("--background", choices=("random", "flat", "gradient", "image"), default="random")
+    video.add_argument("--background-images", default=None, help="folder of background images")
+    video.add_argument("--overwrite", action="store_true", help="replace another job's files in --out")
+    video.set_defaults(func=_run_video)
+
+    dataset = render.add_parser("dataset", help="a training set of clips of the built-in animal (the main job's default data)")
+    dataset.add_argument("--out", required=True)
+    dataset.add_argument("--clips", type=int, default=40)
+    dataset.add_argument("--frames", type=int, default=10)
+    dataset.add_argument("--resolution", type=int, default=128)
+    dataset.add_argument("--spp", type=int, default=8)
+    dataset.add_argument("--seed", type=int, default=0)
+    dataset.add_argument("--gait", default="cycle", help="cycle (through the gait library), random, or one gait")
+    dataset.add_argument("--background-images", default=None)
+    _add_job_options(dataset)
+    dataset.set_defaults(func=_run_dataset)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     from ponymitsuba.bench import render as bench_render
@@ -146,6 +177,31 @@ def _run_turntable(args) -> int:
     summary = run_turntable(cfg, args.out, Shard.parse(args.shard), args.workers, args.overwrite, show_progress=not args.quiet)
     rate = summary["rendered"] / summary["seconds"] if summary["seconds"] > 0 and summary["rendered"] else 0.0
     print(f"turntable: rendered {summary['rendered']} view(s), {summary['skipped']} already done, {rate:.2f} frames/s -> {args.out}")
+    return 0
+
+
+def _run_video(args) -> int:
+    from ponymitsuba.dataset.video import VideoConfig, run_video
+
+    cfg = VideoConfig(source=args.source, gait=args.gait, motion=args.motion, sequence=args.sequence, start=args.start, mesh=args.mesh,
+                      frames=args.frames, resolution=args.resolution, spp=args.spp, seed=args.seed, background=args.background,
+                      background_images=args.background_images)
+    summary = run_video(cfg, args.out, overwrite=args.overwrite)
+    if summary["skipped"]:
+        print(f"video: {args.out} is already complete")
+    else:
+        print(f"video: rendered {summary['rendered']} frames, {summary['rendered'] / max(summary['seconds'], 1e-9):.2f} frames/s -> {args.out}")
+    return 0
+
+
+def _run_dataset(args) -> int:
+    from ponymitsuba.dataset.jobs import Shard
+    from ponymitsuba.dataset.video import DatasetConfig, run_dataset
+
+    cfg = DatasetConfig(clips=args.clips, frames=args.frames, resolution=args.resolution, spp=args.spp, seed=args.seed, gait=args.gait, background_images=args.background_images)
+    summary = run_dataset(cfg, args.out, Shard.parse(args.shard), args.workers, args.overwrite, show_progress=not args.quiet)
+    rate = summary["rendered"] * cfg.frames / summary["seconds"] if summary["rendered"] and summary["seconds"] > 0 else 0.0
+    print(f"dataset: rendered {summary['rendered']} clip(s), {summary['skipped']} already done, {rate:.2f} frames/s -> {args.out}")
     return 0
 
 

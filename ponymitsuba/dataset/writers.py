@@ -66,8 +66,9 @@ def nerfstudio_transforms(cameras: list[Camera], file_paths: list[str]) -> dict:
 
 
 def keypoints_with_visibility(points: np.ndarray, camera: Camera, view: View, thickness: float = 0.25) -> list[list[float]]:
-    """[[u, v, visible], ...] for 3D points: visible when inside the frame, on the mask, and
-    at most `thickness` behind the visible surface (joints lie inside the body)."""
+    """[[u, v, visible], ...] for 3D points: visible when inside the frame and, at its pixel
+    or one of its 8 neighbours (the point may sit on a silhouette), on the mask and at most
+    `thickness` behind the visible surface (joints lie inside the body)."""
     uv = camera.project(points)
     depth = (points @ camera.world_to_camera[:3, :3].T + camera.world_to_camera[:3, 3])[:, 2]
     out = []
@@ -76,7 +77,9 @@ def keypoints_with_visibility(points: np.ndarray, camera: Camera, view: View, th
         visible = False
         if inside:
             px, py = int(u), int(v)
-            surface = view.depth[py, px]
-            visible = bool(view.rgba[py, px, 3] > 0.5 and surface > 0 and z - surface < thickness)
+            ys = slice(max(py - 1, 0), py + 2)
+            xs = slice(max(px - 1, 0), px + 2)
+            surface, alpha = view.depth[ys, xs], view.rgba[ys, xs, 3]
+            visible = bool(((alpha > 0.5) & (surface > 0) & (z - surface < thickness)).any())
         out.append([float(u), float(v), 1.0 if visible else 0.0])
     return out
