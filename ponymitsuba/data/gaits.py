@@ -29,15 +29,39 @@ bone and all its ancestors; the generator uses that to place the feet.
 
 How the motion is made: the body (root pitch, bounce, forward progress,
 spine and neck flexion, tail) follows periodic curves of the cycle phase
-``phase + speed * t``; each foot follows a target on the ground plane
+``phase + speed * t``; each foot follows a target in the sagittal plane
 (stance: fixed on the ground while the body moves over it; swing: lifted on
 an arc and carried forwards) and the three leg bones are solved for it by
-planar inverse kinematics on the skeleton's sagittal projection (the top bone
-along the hip-foot line, then a two-bone solve with the front carpus bending
-forwards and the hind hock backwards). With ``skeleton=None`` the geometry of
-the built-in animal (seed 0) is used; pass the animal's skeleton for exact
-foot contact on another one. Finally every angle is clipped to 97 % of the
-articulation constraint (:data:`ANGLE_LIMITS`).
+planar inverse kinematics on the skeleton's sagittal projection (a "Z" fold:
+front elbow back and carpus forwards, hind stifle forwards and hock back;
+see ``_Rig2D.solve_leg``). The body never rises higher than the stance legs
+reach. With ``skeleton=None`` the geometry of the built-in animal (seed 0) is
+used; pass the animal's skeleton for exact foot contact on another one.
+Finally every angle is clipped to 97 % of the articulation constraint
+(:data:`ANGLE_LIMITS`).
+
+The gaits:
+
+* ``walk``: 4-beat lateral sequence, touch-downs LH 0, LF 0.25, RH 0.5, RF
+  0.75 of the cycle, duty factor 0.65 (two or three feet always down), small
+  double bounce, head nodding twice per stride.
+* ``trot``: diagonal pairs LF + RH, then RF + LH half a cycle later, duty 0.42
+  (a short suspension), body lowest at each mid-stance, tail lifted.
+* ``gallop``: transverse (horse) gallop, right lead LH 0, RH 0.12, LF 0.30,
+  RF 0.42 (``lead='left'`` mirrors it), duty 0.32, a gathered suspension of
+  about a quarter cycle, body pitching nose-up over the hind stance and
+  nose-down over the fore stance, spine arching and extending, neck pumping.
+* ``eat``: grazing; the neck bends down at the withers and its base, the head
+  turns so the muzzle points down, chewing and slow nodding; one front foot
+  forward, the other back, legs folded a little. The skeleton has only two
+  bones (about half a leg long) in front of the front legs' attachment, so
+  within the 60-degree limits the muzzle gets to about half a leg above the
+  ground (on the built-in animal the head's lowest point drops by 0.5 or more).
+* ``jump``: a rear (courbette): crouch, the body pitches up to about 35 degrees
+  about the hind hips with the front legs folded, a small hop on the hind legs
+  at the top, then the front legs reach forwards and land, absorbing.
+* ``idle``: standing with feet planted: slow sideways and fore-aft weight
+  shifts, breathing, looking around, tail swishing and flicking.
 
 JSON motion format (:func:`save_motion` / :func:`load_motion`), one object::
 
@@ -61,7 +85,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -338,9 +362,7 @@ class _Rig2D:
         self.ground = float(self.foot_rest[:, 1].min())
         self.leg_length = np.array([self.length[[_top_bone(l), _mid_bone(l), _foot_bone(l)]].sum() for l in range(4)])
         j3 = skeleton.joints.detach().cpu().numpy()
-        span = j3[self.foot_joint] - j3[self.hip_joint]  # (4, 3) hip to foot
-        self.leg_length_3d = np.linalg.norm(span, axis=-1)
-        self.leg_lean = np.arctan2(np.abs(span[:, 0]), np.linalg.norm(span[:, 1:], axis=-1))  # outwards, rest
+        self.leg_length_3d = np.linalg.norm(j3[self.foot_joint] - j3[self.hip_joint], axis=-1)
 
     def point(self, joint: int, bone: int, flex: np.ndarray, pitch: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """(T, 2) posed sagittal position of rest joint ``joint`` moving with ``bone``."""
@@ -357,45 +379,54 @@ class _Rig2D:
     def hip(self, leg: int, flex, pitch, trans) -> np.ndarray:
         return self.point(self.hip_joint[leg], self.attachment[leg], flex, pitch, trans)
 
-    def solve_leg(self, leg: int, foot: np.ndarray, flex: np.ndarray, pitch: np.ndarray, trans: np.ndarray,
-                  splay: float = 0.0) -> None:
+    def solve_leg(self, leg: int, foot: np.ndarray, flex: np.ndarray, pitch: np.ndarray, trans: np.ndarray) -> None:
         """Write the three flexions of ``leg`` into ``flex`` so that its foot reaches ``foot`` (T, 2).
 
-        Planar three-bone inverse kinematics with a "Z" fold: the top and foot bones stay
-        parallel and the middle one tilts the other way, so the two leg joints bend by the
-        same angle in opposite directions (the least bending for a given shortening). It is
-        the two-bone triangle (top + foot, middle) with the hip-foot distance as third side.
-        The front legs fold with the elbow back and the carpus forwards (hoof tucked back),
-        the hind legs with the stifle forwards and the hock back. A target out of reach
-        gets a straight leg pointing at it. ``splay``: the leg's sideways tilt (radians, set
-        by the caller as the top bone's side angle), which shortens its sagittal projection.
+        Planar three-bone inverse kinematics. The "Z" fold keeps the top and foot bones
+        parallel and tilts the middle one the other way, so both leg joints bend by the same
+        angle in opposite directions, the least bending for a given shortening (it is the
+        two-bone triangle of top + foot and middle with the hip-foot distance as third side).
+        The top bone takes ``_TOP_SHARE`` of the Z fold's tilt and a two-bone solve places the
+        lower bones; where that would bend a joint past the constraint with the foot near the
+        ground, the share grows towards the pure Z fold. The front legs fold with the elbow back and the carpus
+        forwards (hoof tucked back), the hind legs with the stifle forwards and the hock back.
+        A target out of reach gets a straight leg pointing at it.
         """
         top, mid, low = _top_bone(leg), _mid_bone(leg), _foot_bone(leg)
-        lean = float(self.leg_lean[leg])
-        k = math.cos(lean + splay) / math.cos(lean)  # sagittal shortening of the splayed leg
-        m, l2 = (self.length[top] + self.length[low]) * k, self.length[mid] * k
+        l1, l2, l3 = self.length[top], self.length[mid], self.length[low]
         hip = self.hip(leg, flex, pitch, trans)
+        parent = self.delta(self.attachment[leg], flex, pitch)
         v = foot - hip
         psi = _ang(v)
+        m = l1 + l3
         d = np.clip(np.linalg.norm(v, axis=-1), abs(m - l2) + 1e-9, (m + l2) * (1.0 - 1e-12))
         x = np.arccos(np.clip((d * d + m * m - l2 * l2) / (2.0 * d * m), -1.0, 1.0))
         fold = 1.0 if leg in FRONT else -1.0
-        phi1 = psi + fold * _TOP_SHARE * x  # the top bone takes part of the Z fold's tilt
-        knee = hip + self.length[top] * k * _dir(phi1)
-        l2s, l3s = l2, self.length[low] * k
-        w = foot - knee
-        e = np.clip(np.linalg.norm(w, axis=-1), abs(l2s - l3s) + 1e-9, (l2s + l3s) * (1.0 - 1e-12))
-        a = np.arccos(np.clip((e * e + l2s * l2s - l3s * l3s) / (2.0 * e * l2s), -1.0, 1.0))
-        phi2 = _ang(w) - fold * a  # front: carpus ahead of the knee-foot line; hind: hock behind
-        ankle = knee + l2s * _dir(phi2)
-        phi3 = _ang(foot - ankle)
-        parent = self.delta(self.attachment[leg], flex, pitch)
-        d1 = phi1 - self.rest_angle[top]
-        d2 = phi2 - self.rest_angle[mid]
-        d3 = phi3 - self.rest_angle[low]
-        flex[:, top] = _wrap(d1 - parent)
-        flex[:, mid] = _wrap(d2 - d1)
-        flex[:, low] = _wrap(d3 - d2)
+        limit = _CLIP * float(ANGLE_LIMITS[top, 0])
+        # a clipped joint leaves the foot short of its target: harmless for a foot high in
+        # the swing, but near the ground it would sink, so there the fold is redistributed
+        low_foot = foot[:, 1] < self.ground + _LOW_FOOT * self.leg_length[leg]
+        best, best_excess = None, None
+        for share in _TOP_SHARES:
+            phi1 = psi + fold * share * x  # the top bone takes part of the Z fold's tilt
+            knee = hip + l1 * _dir(phi1)
+            w = foot - knee
+            e = np.clip(np.linalg.norm(w, axis=-1), abs(l2 - l3) + 1e-9, (l2 + l3) * (1.0 - 1e-12))
+            a = np.arccos(np.clip((e * e + l2 * l2 - l3 * l3) / (2.0 * e * l2), -1.0, 1.0))
+            phi2 = _ang(w) - fold * a  # front: carpus ahead of the knee-foot line; hind: hock behind
+            phi3 = _ang(foot - (knee + l2 * _dir(phi2)))
+            d1 = phi1 - self.rest_angle[top]
+            d2 = phi2 - self.rest_angle[mid]
+            d3 = phi3 - self.rest_angle[low]
+            cand = np.stack([_wrap(d1 - parent), _wrap(d2 - d1), _wrap(d3 - d2)], -1)
+            excess = np.maximum(np.abs(cand).max(-1) - limit, 0.0)
+            if best is None:
+                best, best_excess = cand, excess
+            else:  # near the ground, keep the smallest share within the limit (or the least excess)
+                better = low_foot & (best_excess > 0) & (excess < best_excess - 1e-9)
+                best = np.where(better[:, None], cand, best)
+                best_excess = np.where(better, excess, best_excess)
+        flex[:, top], flex[:, mid], flex[:, low] = best[:, 0], best[:, 1], best[:, 2]
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -441,8 +472,11 @@ _REACH = 0.995  # stance legs stay this fraction of their length or shorter (sli
 # Share of the Z fold's tilt the top bone takes (1: top and foot bones parallel, the least
 # bending; 0: top bone on the hip-foot line, so its flexion is the leg's protraction angle
 # and diagonal legs' curves match). 0.3 keeps the trot's diagonal top-bone flexion curves
-# correlated above 0.9 at little extra bending of the lower joints.
+# correlated above 0.9 at little extra bending of the lower joints; where the lower joints
+# would pass the constraint, the larger shares are tried in turn.
 _TOP_SHARE = 0.3
+_TOP_SHARES = (_TOP_SHARE, 0.5, 0.7, 0.85, 1.0)
+_LOW_FOOT = 0.05  # (leg lengths) feet this close to the ground must not end below their target
 
 
 def _locomotion(cfg: dict, p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -> None:
@@ -521,12 +555,13 @@ def _locomotion(cfg: dict, p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side
         rig.solve_leg(leg, feet[leg], flex, pitch, trans)
 
 
-# Eat: the grazing key pose (degrees of flexion; found by maximising the head's drop on the
-# built-in animal with every leg joint under 55 degrees): the neck bends down at the withers
-# and the neck base; the front legs splay (one forward, one back, both a little outwards)
-# and fold to lower the chest. The head-side spine is short (the front legs hang from its
-# middle), so the muzzle ends about half a leg above the ground, not on it.
-_EAT = dict(withers=30.0, neck=50.0, head=-15.0, ahead=0.3, behind=-0.15, splay=0.0)
+# Eat: the grazing key pose (degrees of flexion, tuned on the built-in animal: the lowest head
+# that keeps every leg joint under about 53 degrees and looks like grazing): the neck bends down
+# at the withers and the neck base, the head turns back a little so the muzzle points down; the
+# front legs stand one forward, one back and fold to lower the chest. The head-side spine is
+# short (the front legs hang from its middle, only two bones, about half a leg, remain for the
+# neck and head), so the muzzle ends about half a leg above the ground, not on it.
+_EAT = dict(withers=26.0, neck=54.0, head=-15.0, ahead=0.2, behind=-0.25)  # feet: leg lengths from the hip
 
 
 def _eat(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -> None:
@@ -545,16 +580,13 @@ def _eat(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) ->
     swish = 12.0 * _DEG * amp * p.tail_swish * np.sin(0.5 * ph)
     side[:, TAIL_TIP] += swish
     side[:, TAIL_BASE] += 0.4 * swish
-    # feet planted: one front foot forward, the other back, both splayed outwards
+    # feet planted: one front foot forward, the other back
     ahead = FR if p.lead == "right" else FL
     for leg in range(4):
         foot = np.broadcast_to(rig.foot_rest[leg], u.shape + (2,)).copy()
-        splay = 0.0
         if leg in FRONT:
-            foot[:, 0] += (_EAT["ahead"] if leg == ahead else _EAT["behind"]) * L
-            splay = _EAT["splay"] * _DEG
-            side[:, _top_bone(leg)] += splay if leg == FL else -splay  # outwards: +x on the left
-        rig.solve_leg(leg, foot, flex, pitch, trans, splay)
+            foot[:, 0] = rig.joints[rig.hip_joint[leg], 0] + (_EAT["ahead"] if leg == ahead else _EAT["behind"]) * L
+        rig.solve_leg(leg, foot, flex, pitch, trans)
 
 
 def _jump(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -> None:
@@ -601,7 +633,8 @@ def _jump(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -
             flex[:, b] = (1.0 - w) * flex[:, b] + w * angle * _DEG
 
 
-def _idle(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -> None:
+def _idle(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -> np.ndarray:
+    """Standing; returns the sideways (x) weight shift of the root."""
     amp = p.amplitude
     L = float(rig.leg_length.mean())
     ph = 2.0 * math.pi * u
@@ -629,6 +662,7 @@ def _idle(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -
         rig.solve_leg(leg, foot, flex, pitch, trans)
         side[:, _top_bone(leg)] += -np.arcsin(np.clip(shift_x / rig.leg_length_3d[leg], -1.0, 1.0))
     return shift_x
+
 
 _GENERATORS = {"eat": _eat, "jump": _jump, "idle": _idle}
 
