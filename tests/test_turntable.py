@@ -135,7 +135,12 @@ def test_killed_run_resumes_without_duplicates_or_truncated_files(tmp_path):
     resumed, reference = _tree(out), _tree(tmp_path / "reference")
     assert resumed.keys() == reference.keys()  # no temporaries, no duplicates
     differing = [k for k in reference if resumed[k] != reference[k]]
-    assert not differing, differing  # nothing truncated
+    detail = []
+    for k in differing[:2]:
+        if k.endswith(".exr"):
+            a, b = read_exr(out / k), read_exr(tmp_path / "reference" / k)
+            detail.append({c: float(np.abs(a[c] - b[c]).max()) for c in a})
+    assert not differing, (differing, detail)  # nothing truncated
 
 
 def test_bad_input_is_refused(tmp_path):

@@ -10,6 +10,7 @@ but a job) is refused unless `overwrite`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -87,6 +88,24 @@ def remove_stale_temporaries(out: Path) -> int:
             path.unlink()
             count += 1
     return count
+
+
+@contextlib.contextmanager
+def single_threaded_torch():
+    """Run torch on one thread inside the block.
+
+    A multi-threaded matrix product may split its sums differently when the
+    machine is busy, which changes the last bits of posed vertices and so the
+    bytes of every EXR; datasets must not depend on the load of the machine.
+    """
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def progress_bar(total: int, description: str, disable: bool = False):

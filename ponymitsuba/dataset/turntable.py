@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ponymitsuba.dataset.jobs import Shard, prepare_job_dir, progress_bar
+from ponymitsuba.dataset.jobs import Shard, prepare_job_dir, progress_bar, single_threaded_torch
 from ponymitsuba.errors import InputError
 from ponymitsuba.io.atomic import write_text_atomic
 
@@ -113,6 +113,12 @@ class _Subject:
     """The posed animal of a job, built identically in every process."""
 
     def __init__(self, cfg: TurntableConfig):
+        from ponymitsuba.dataset.jobs import single_threaded_torch
+
+        with single_threaded_torch():
+            self._build(cfg)
+
+    def _build(self, cfg: TurntableConfig) -> None:
         from ponymitsuba.instance import prepare_instance
         from ponymitsuba.rig.skinning import posed_joints
 
@@ -169,7 +175,8 @@ def _render_one(cfg: TurntableConfig, out: Path, view: int, subject: _Subject | 
     subject = subject or _worker_state.setdefault("subject", _Subject(cfg))
     camera = _cameras(cfg)[view]
     lights = Lights(torch.tensor(cfg.light_direction), torch.tensor(cfg.ambient), torch.tensor(cfg.diffuse))
-    result = render_view(subject.vertices, subject.faces, camera, lights, torch.tensor(cfg.albedo), _settings(cfg, view))
+    with single_threaded_torch():  # see single_threaded_torch: bytes must not depend on the machine's load
+        result = render_view(subject.vertices, subject.faces, camera, lights, torch.tensor(cfg.albedo), _settings(cfg, view))
     write_view(result, *_paths(out, view), background=cfg.background)
 
 

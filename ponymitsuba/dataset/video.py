@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ponymitsuba.dataset.jobs import Shard, prepare_job_dir, progress_bar
+from ponymitsuba.dataset.jobs import Shard, prepare_job_dir, progress_bar, single_threaded_torch
 from ponymitsuba.errors import InputError
 from ponymitsuba.io.atomic import write_text_atomic
 
@@ -227,6 +227,11 @@ def _sharpness(rgb8: np.ndarray, box) -> float:
 
 def render_clip(cfg: VideoConfig, out: Path) -> None:
     """Render one clip into `out` (frames, masks, boxes, then ground_truth.json)."""
+    with single_threaded_torch():  # bytes must not depend on the machine's load
+        _render_clip(cfg, out)
+
+
+def _render_clip(cfg: VideoConfig, out: Path) -> None:
     from ponymitsuba.dataset.writers import camera_record, keypoints_with_visibility
     from ponymitsuba.io.images import linear_to_srgb8, write_png_u8
     from ponymitsuba.mesh.landmarks import NAMES
