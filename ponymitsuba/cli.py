@@ -86,7 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     video.add_argument("--seed", type=int, default=0, help="draws camera, light, albedo, background, proportions, gait parameters")
     video.add_argument("--background", choices=("random", "flat", "gradient", "image"), default="random")
     video.add_argument("--background-images", default=None, help="folder of background images")
+    video.add_argument("--shard", default=None, metavar="I/N", help="render frames t with t %% N == I")
     video.add_argument("--overwrite", action="store_true", help="replace another job's files in --out")
+    video.add_argument("--quiet", action="store_true", help="no progress bar")
     video.set_defaults(func=_run_video)
 
     dataset = render.add_parser("dataset", help="a training set of clips of the built-in animal (the main job's default data)")
@@ -181,16 +183,15 @@ def _run_turntable(args) -> int:
 
 
 def _run_video(args) -> int:
+    from ponymitsuba.dataset.jobs import Shard
     from ponymitsuba.dataset.video import VideoConfig, run_video
 
     cfg = VideoConfig(source=args.source, gait=args.gait, motion=args.motion, sequence=args.sequence, start=args.start, mesh=args.mesh,
                       frames=args.frames, resolution=args.resolution, spp=args.spp, seed=args.seed, background=args.background,
                       background_images=args.background_images)
-    summary = run_video(cfg, args.out, overwrite=args.overwrite)
-    if summary["skipped"]:
-        print(f"video: {args.out} is already complete")
-    else:
-        print(f"video: rendered {summary['rendered']} frames, {summary['rendered'] / max(summary['seconds'], 1e-9):.2f} frames/s -> {args.out}")
+    summary = run_video(cfg, args.out, Shard.parse(args.shard), overwrite=args.overwrite, show_progress=not args.quiet)
+    rate = summary["rendered"] / summary["seconds"] if summary["rendered"] and summary["seconds"] > 0 else 0.0
+    print(f"video: rendered {summary['rendered']} frame(s), {summary['skipped']} already done, {rate:.2f} frames/s -> {args.out}")
     return 0
 
 

@@ -87,11 +87,26 @@ def test_dataset_shards_equal_one_run(tmp_path):
         return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
     whole, sharded = tree(tmp_path / "whole"), tree(tmp_path / "sharded")
-    assert len(whole) == 4 * (2 * 3 + 1) + 1
+    assert len(whole) == 4 * (2 * 4 + 1) + 1
     assert whole.keys() == sharded.keys()
     assert [k for k in whole if whole[k] != sharded[k]] == []
     summary = run_dataset(cfg, tmp_path / "whole", show_progress=False)  # complete: nothing to do
     assert summary == {"rendered": 0, "skipped": 4, "seconds": summary["seconds"]}
+
+
+def test_video_shards_assemble_the_same_clip(tmp_path):
+    cfg = dict(gait="walk", frames=4, resolution=32, spp=2, seed=9)
+    run_video(VideoConfig(**cfg), tmp_path / "whole")
+    first = run_video(VideoConfig(**cfg), tmp_path / "sharded", Shard(0, 2))
+    assert first["rendered"] == 2 and not (tmp_path / "sharded" / "ground_truth.json").exists()
+    run_video(VideoConfig(**cfg), tmp_path / "sharded", Shard(1, 2))
+
+    def tree(root):
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    whole, sharded = tree(tmp_path / "whole"), tree(tmp_path / "sharded")
+    assert whole.keys() == sharded.keys() and [k for k in whole if whole[k] != sharded[k]] == []
+    assert run_video(VideoConfig(**cfg), tmp_path / "whole")["rendered"] == 0  # resumes: nothing left
 
 
 def test_bad_video_input(tmp_path):

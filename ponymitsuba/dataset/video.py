@@ -7,7 +7,9 @@ A clip folder, in the video layout of SPEC section 8:
     0000000_box.txt     "frame_id x0 y0 w h full_w full_h sharpness": the bounding
                         box of the mask's pixels >= 128 in the full frame; sharpness = variance of
                         the grey image's Laplacian inside the box
-    ground_truth.json   written last (a clip is complete when it exists)
+    .truth/0000000.json the frame's part of the ground truth (camera, box, keypoints)
+    ground_truth.json   assembled from the records once every frame has one
+                        (a clip is complete when it exists)
 
 ground_truth.json (schema "ponymitsuba video ground truth v1"):
 
@@ -225,16 +227,25 @@ def _sharpness(rgb8: np.ndarray, box) -> float:
     return float(lap.var())
 
 
-def render_clip(cfg: VideoConfig, out: Path) -> None:
-    """Render one clip into `out` (frames, masks, boxes, then ground_truth.json)."""
+def render_clip(cfg: VideoConfig, out: Path, frames: list[int] | None = None, progress=None) -> int:
+    """Render `frames` (default all) of one clip into `out`; returns how many were rendered.
+
+    Each frame writes its images, box and a record `.truth/<frame>.json`; the
+    run that finds every frame's record present writes ground_truth.json, so
+    shards of one clip assemble the same file a single run writes.
+    """
     with single_threaded_torch():  # bytes must not depend on the machine's load
-        _render_clip(cfg, out)
+        return _render_clip(cfg, out, frames, progress)
 
 
-def _render_clip(cfg: VideoConfig, out: Path) -> None:
-    from ponymitsuba.dataset.writers import camera_record, keypoints_with_visibility
+def _frame_paths(out: Path, t: int) -> list[Path]:
+    stem = f"{t:07d}"
+    return [out / f"{stem}_rgb.png", out / f"{stem}_mask.png", out / f"{stem}_box.txt", out / ".truth" / f"{stem}.json"]
+
+
+def _render_clip(cfg: VideoConfig, out: Path, frames: list[int] | None, progress) -> int:
+    from ponymitsuba.dataset.writers import keypoints_with_visibility
     from ponymitsuba.io.images import linear_to_srgb8, write_png_u8
-    from ponymitsuba.mesh.landmarks import NAMES
     from ponymitsuba.render import Lights, RenderSettings
     from ponymitsuba.render.views import render_view
 
@@ -244,8 +255,8 @@ def _render_clip(cfg: VideoConfig, out: Path) -> None:
     background = _background_image(look.background, cfg.resolution)
     lights = Lights(torch.tensor(look.light_direction), torch.tensor(look.ambient), torch.tensor(look.diffuse))
     out.mkdir(parents=True, exist_ok=True)
-    cameras, boxes, keypoints, landmark_2d = [], [], [], []
-    for t in range(cfg.frames):
+    todo = [t for t in (range(cfg.frames) if frames is None else frames) if not all(p.is_file() for p in _frame_paths(out, t))]
+    for t in todo:
         vertices = clip.vertices[t]
         camera = _tracking_camera(look, vertices.mean(0), cfg.resolution)
         view = render_view(vertices, clip.faces, camera, lights, torch.tensor(look.albedo), RenderSettings(mode="shading", spp=cfg.spp, seed=cfg.seed * 7919 + t))
@@ -253,33 +264,47 @@ def _render_clip(cfg: VideoConfig, out: Path) -> None:
         mask8 = np.round(np.clip(view.rgba[..., 3], 0, 1) * 255).astype(np.uint8)
         mask = mask8 >= 128  # the box is of the mask as written
         if not mask.any():
-            raise InputError(f"frame {t} of the clip renders an empty mask (the camera misses the animal)")
+            raise InputError(f"frame {t} of the clip renders an empty mask (the camera misses the animal)", out)
         ys, xs = np.nonzero(mask)
         box = [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
-        stem = out / f"{t:07d}"
-        write_png_u8(f"{stem}_rgb.png", rgb8)
-        write_png_u8(f"{stem}_mask.png", mask8)
-        write_text_atomic(f"{stem}_box.txt", f"{t} {box[0]} {box[1]} {box[2]} {box[3]} {cfg.resolution} {cfg.resolution} {_sharpness(rgb8, box):.4f}\n")
-        cameras.append(camera)
-        boxes.append(box)
-        if clip.joints is not None:
-            keypoints.append(keypoints_with_visibility(clip.joints[t], camera, view))
-        landmark_2d.append(keypoints_with_visibility(vertices[clip.landmark_ids], camera, view, thickness=0.15))
-    first = camera_record(cameras[0])
+        rgb_path, mask_path, box_path, record_path = _frame_paths(out, t)
+        write_png_u8(rgb_path, rgb8)
+        write_png_u8(mask_path, mask8)
+        write_text_atomic(box_path, f"{t} {box[0]} {box[1]} {box[2]} {box[3]} {cfg.resolution} {cfg.resolution} {_sharpness(rgb8, box):.4f}\n")
+        record = {
+            "world_to_camera_opencv": camera.world_to_camera.tolist(),
+            "box": box,
+            "keypoints_2d": None if clip.joints is None else keypoints_with_visibility(clip.joints[t], camera, view),
+            "landmarks_2d": keypoints_with_visibility(vertices[clip.landmark_ids], camera, view, thickness=0.15),
+        }
+        write_text_atomic(record_path, json.dumps(record))
+        if progress:
+            progress(1)
+    if all(_frame_paths(out, t)[3].is_file() for t in range(cfg.frames)):
+        _write_ground_truth(cfg, out, clip, look)
+    return len(todo)
+
+
+def _write_ground_truth(cfg: VideoConfig, out: Path, clip: "_Clip", look: _Appearance) -> None:
+    from ponymitsuba.dataset.writers import camera_record
+    from ponymitsuba.mesh.landmarks import NAMES
+
+    records = [json.loads(_frame_paths(out, t)[3].read_text()) for t in range(cfg.frames)]
+    first = camera_record(_tracking_camera(look, clip.vertices[0].mean(0), cfg.resolution))
     truth = {
         "schema": "ponymitsuba video ground truth v1",
         "source": clip.source,
         "frames": cfg.frames,
         "image_size": [cfg.resolution, cfg.resolution],
         "frame": "SPEC: y up, head +z, units of the rest mesh normalised to longest side 2",
-        "camera": {"fov_x_deg": first["fov_x_deg"], "K": first["K"], "world_to_camera_opencv": [c.world_to_camera.tolist() for c in cameras]},
+        "camera": {"fov_x_deg": first["fov_x_deg"], "K": first["K"], "world_to_camera_opencv": [r["world_to_camera_opencv"] for r in records]},
         "root_pose": None if clip.rotations is None else [{"axis_angle": r.tolist(), "translation": tr.tolist()} for r, tr in zip(clip.root_rotation, clip.root_translation)],
         "bone_names": clip.bone_names,
         "bone_rotations_euler_xyz": None if clip.rotations is None else clip.rotations.tolist(),
         "joints_3d": None if clip.joints is None else clip.joints.tolist(),
-        "keypoints_2d": keypoints or None,
-        "landmarks": {"names": list(NAMES), "vertex_ids": clip.landmark_ids, "points_3d": clip.vertices[:, clip.landmark_ids].tolist(), "keypoints_2d": landmark_2d},
-        "boxes": boxes,
+        "keypoints_2d": None if clip.joints is None else [r["keypoints_2d"] for r in records],
+        "landmarks": {"names": list(NAMES), "vertex_ids": clip.landmark_ids, "points_3d": clip.vertices[:, clip.landmark_ids].tolist(), "keypoints_2d": [r["landmarks_2d"] for r in records]},
+        "boxes": [r["box"] for r in records],
         "lights": {"direction": look.light_direction, "ambient": look.ambient, "diffuse": look.diffuse},
         "albedo": look.albedo,
         "background": look.background,
@@ -291,14 +316,15 @@ def clip_done(out: Path) -> bool:
     return (out / "ground_truth.json").is_file()
 
 
-def run_video(cfg: VideoConfig, out_dir, overwrite: bool = False) -> dict:
+def run_video(cfg: VideoConfig, out_dir, shard: Shard = Shard(), overwrite: bool = False, show_progress: bool = False) -> dict:
+    """Render this shard's missing frames of one clip (frames t with t % N == I)."""
     cfg.validate()
-    out = prepare_job_dir(out_dir, "video", asdict(cfg), ["ground_truth.json"], overwrite)
-    if clip_done(out):
-        return {"rendered": 0, "skipped": 1, "seconds": 0.0}
+    out = prepare_job_dir(out_dir, "video", asdict(cfg), ["ground_truth.json", ".truth"] + [f"{t:07d}_{k}" for t in range(cfg.frames) for k in ("rgb.png", "mask.png", "box.txt")], overwrite)
+    frames = shard.items(cfg.frames)
     started = time.perf_counter()
-    render_clip(cfg, out)
-    return {"rendered": cfg.frames, "skipped": 0, "seconds": time.perf_counter() - started}
+    with progress_bar(len(frames), "video", disable=not show_progress) as bar:
+        rendered = render_clip(cfg, out, frames, bar.update)
+    return {"rendered": rendered, "skipped": len(frames) - rendered, "seconds": time.perf_counter() - started}
 
 
 @dataclass
