@@ -131,7 +131,9 @@ def test_killed_run_resumes_without_duplicates_or_truncated_files(tmp_path):
     done_before = len(list((out / "images").glob("[0-9]*.png")))
     assert 3 <= done_before < 12, done_before
     subprocess.run(args, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    run_turntable(TurntableConfig(azimuth_steps=12, resolution=64, spp=64), tmp_path / "reference", show_progress=False)
+    # The uninterrupted reference runs in a fresh process too, like the two runs above.
+    reference_args = [a if a != str(out) else str(tmp_path / "reference") for a in args]
+    subprocess.run(reference_args, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     resumed, reference = _tree(out), _tree(tmp_path / "reference")
     assert resumed.keys() == reference.keys()  # no temporaries, no duplicates
     differing = [k for k in reference if resumed[k] != reference[k]]
