@@ -183,3 +183,15 @@ def test_skeleton_heuristic_succeeds(seed):
     # Front feet in front (+z), left feet on +x, in the documented leg order.
     signs = np.sign(feet[:, [0, 2]])
     assert signs.tolist() == [[1, 1], [1, -1], [-1, -1], [-1, 1]]
+
+
+def test_same_seed_same_animal_after_unrelated_pymeshlab_work():
+    """pymeshlab keeps filter state within a process; the generator must not depend on it."""
+    from ponymitsuba.mesh.clean import CleanOptions, clean_mesh
+
+    before = make_quadruped(0)
+    sphere = trimesh.creation.icosphere(3)
+    clean_mesh(TriMesh(sphere.vertices, sphere.faces), CleanOptions(target_faces=300))
+    clean_mesh(TriMesh(sphere.vertices, sphere.faces), CleanOptions(remesh=True, target_faces=600))
+    after = make_quadruped(0)
+    assert np.array_equal(before.vertices, after.vertices) and np.array_equal(before.faces, after.faces)

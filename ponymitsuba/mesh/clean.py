@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 
 from ponymitsuba.errors import MeshError
 from ponymitsuba.mesh.io import validate_mesh
+from ponymitsuba.mesh.meshlab import decimate, isotropic_remesh
 from ponymitsuba.mesh.types import TriMesh
 
 
@@ -279,8 +280,10 @@ def clean_mesh(mesh: TriMesh, options: CleanOptions | None = None) -> CleanResul
     if opt.keep_largest_component:
         step("keep largest component", _keep_largest)
     if opt.close_holes_max_edges > 0:
-        step("close holes", _filter("meshing_close_holes", maxholesize=int(opt.close_holes_max_edges),
-                                    newfaceselected=False, selfintersection=True, refinehole=False))
+        # Every parameter explicit: pymeshlab carries filter state between calls (see mesh/meshlab.py).
+        step("close holes", _filter("meshing_close_holes", maxholesize=int(opt.close_holes_max_edges), selected=False,
+                                    newfaceselected=False, selfintersection=True, refinehole=False,
+                                    refineholeedgelen=pymeshlab.PercentageValue(3.0)))
         # pymeshlab leaves holes it cannot triangulate without degenerate faces
         # (e.g. a hole pinched at a vertex that the non-manifold repair split).
         step("fan-fill remaining holes", lambda x: _fan_fill_holes(x, int(opt.close_holes_max_edges)))
@@ -463,10 +466,8 @@ def _decimate(w: _Work, target: int) -> tuple[_Work, str]:
     if target >= len(w.f):
         return w, f"skipped: already {len(w.f)} <= {target} faces"
     ms = w.meshset()
-    ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=max(int(target), 4), preservetopology=True, preserveboundary=True,
-        optimalplacement=True, planarquadric=True, autoclean=True,
-    )
+    decimate(ms, targetfacenum=max(int(target), 4), preservetopology=True, preserveboundary=True,
+             optimalplacement=True, planarquadric=True, autoclean=True)
     return _Work.of(ms), ""
 
 
@@ -479,7 +480,7 @@ def _remesh(w: _Work, target_faces: int | None) -> tuple[_Work, str]:
         e = _undirected_edges(w.f)
         length = float(np.linalg.norm(w.v[e[:, 0]] - w.v[e[:, 1]], axis=1).mean())
     ms = w.meshset()
-    ms.meshing_isotropic_explicit_remeshing(iterations=10, targetlen=pymeshlab.PureValue(length))
+    isotropic_remesh(ms, length)
     return _Work.of(ms), f"target edge length {length:.4g}"
 
 

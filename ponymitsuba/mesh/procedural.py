@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from ponymitsuba.errors import InputError, MeshError
+from ponymitsuba.mesh.meshlab import decimate, taubin_smooth
 from ponymitsuba.mesh.normalise import normalise
 from ponymitsuba.mesh.types import TriMesh
 
@@ -482,11 +483,10 @@ def _decimate(v: np.ndarray, f: np.ndarray, target: int, smooth_steps: int) -> t
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f.astype(np.int32)))
         if len(f) > attempt_target:
-            ms.meshing_decimation_quadric_edge_collapse(
-                targetfacenum=int(attempt_target), preservetopology=True, preservenormal=True,
-                optimalplacement=True, qualitythr=0.5, autoclean=True)
+            decimate(ms, targetfacenum=int(attempt_target), preservetopology=True, preservenormal=True,
+                     optimalplacement=True, qualitythr=0.5, autoclean=True)
         if smooth_steps:
-            ms.apply_coord_taubin_smoothing(stepsmoothnum=int(smooth_steps))
+            taubin_smooth(ms, stepsmoothnum=int(smooth_steps))
         measures = ms.get_topological_measures()
         if _topology_ok(measures):
             m = ms.current_mesh()
