@@ -39,6 +39,17 @@ import mitsuba as mi
 PSIntegrator = mi.ad.integrators.common.PSIntegrator
 
 
+def silhouette_foreground(ss: mi.SilhouetteSample3f, active: mi.Bool) -> mi.SurfaceInteraction3f:
+    """The surface interaction at a silhouette sample's point, as the camera ray that hits it sees it."""
+    pi_fg = dr.zeros(mi.PreliminaryIntersection3f)
+    pi_fg.valid = active
+    pi_fg.t = 1
+    pi_fg.prim_index = ss.prim_index
+    pi_fg.prim_uv = ss.uv
+    pi_fg.shape = ss.shape
+    return pi_fg.compute_surface_interaction(mi.Ray3f(ss.p - ss.d, ss.d), mi.RayFlags.All, active)
+
+
 class SilhouetteAwareIntegrator(PSIntegrator):
     def __init__(self, props: mi.Properties):
         super().__init__(props)
@@ -86,14 +97,7 @@ class SilhouetteAwareIntegrator(PSIntegrator):
         colour_bg = dr.select(hit_bg, self.shade(scene, si_bg, hit_bg), self.background(scene, ray_bg, active & ~hit_bg))
 
         # Foreground: the silhouette point itself, shaded from the camera side.
-        pi_fg = dr.zeros(mi.PreliminaryIntersection3f)
-        pi_fg.valid = active
-        pi_fg.t = 1
-        pi_fg.prim_index = ss.prim_index
-        pi_fg.prim_uv = ss.uv
-        pi_fg.shape = ss.shape
-        dummy_ray = mi.Ray3f(ss.p - ss.d, ss.d)
-        si_fg = pi_fg.compute_surface_interaction(dummy_ray, mi.RayFlags.All, active)
+        si_fg = silhouette_foreground(ss, active)
         # No shading-normal surgery here (Mitsuba's direct_projective turns
         # normals that face away back towards the camera): `shade` is a
         # closed form of the interpolated normal that the primal render uses

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
+from ponymitsuba.integrators.base import silhouette_foreground
 from ponymitsuba.integrators.shading import lambertian
 
 
@@ -169,13 +170,7 @@ def _silhouette_term(scene, camera: Pinhole, shading: bool, lights, grad: mi.Flo
         si_bg = scene.scene.ray_intersect(ray_bg, ray_flags=mi.RayFlags.All, coherent=False, active=active)
         hit_bg = active & si_bg.is_valid()
         colour_bg = dr.select(hit_bg, _shade(shading, si_bg, frame, lights, hit_bg), mi.Color3f(0.0))
-        pi_fg = dr.zeros(mi.PreliminaryIntersection3f)
-        pi_fg.valid = active
-        pi_fg.t = 1
-        pi_fg.prim_index = ss.prim_index
-        pi_fg.prim_uv = ss.uv
-        pi_fg.shape = ss.shape
-        si_fg = pi_fg.compute_surface_interaction(mi.Ray3f(ss.p - ss.d, ss.d), mi.RayFlags.All, active)
+        si_fg = silhouette_foreground(ss, active)
         colour_fg = _shade(shading, si_fg, frame, lights, active)
         delta_colour = colour_fg - colour_bg
         delta_alpha = dr.select(hit_bg, 0.0, 1.0)

@@ -20,10 +20,10 @@ import numpy as np
 
 from ponymitsuba.backend import mitsuba
 from ponymitsuba.errors import InputError
+from ponymitsuba.scenes.training import camera_space_sensor
 
 KEY_VERTICES = "object.vertex_positions"
 KEY_ALBEDO = "object.vertex_albedo"
-_OPENCV_TO_MITSUBA = np.diag([-1.0, -1.0, 1.0, 1.0])
 INTEGRATORS = ("prb_projective", "direct_projective")
 BSDFS = ("diffuse", "principled")
 
@@ -112,16 +112,7 @@ class PbrScene:
             "type": "scene",
             # hide_emitters: a black background and coverage in alpha, as in the other modes.
             "integrator": {"type": options.integrator, "sppi": 0, "hide_emitters": True, **({"max_depth": options.max_depth} if options.integrator == "prb_projective" else {})},
-            "sensor": {
-                "type": "perspective",
-                "fov": key.fov_deg,
-                "fov_axis": "x",
-                "near_clip": 0.01,
-                "far_clip": 1e4,
-                "to_world": mi.ScalarTransform4f(_OPENCV_TO_MITSUBA.tolist()),
-                "sampler": {"type": "independent", "sample_count": 1},
-                "film": {"type": "hdrfilm", "width": key.width, "height": key.height, "pixel_format": "rgba", "rfilter": {"type": "box"}},
-            },
+            "sensor": camera_space_sensor(key.width, key.height, key.fov_deg),
             "object": mesh,
         }
         if options.envmap is not None:

@@ -38,6 +38,21 @@ class SceneKey:
     pbr: object = None  # PbrOptions for mode "pbr"
 
 
+def camera_space_sensor(width: int, height: int, fov_deg: float) -> dict:
+    """A pinhole at the origin with OpenCV axes (x right, y down, z forward), RGBA film, box filter."""
+    mi = mitsuba()
+    return {
+        "type": "perspective",
+        "fov": fov_deg,
+        "fov_axis": "x",
+        "near_clip": 0.01,
+        "far_clip": 1e4,
+        "to_world": mi.ScalarTransform4f(_OPENCV_TO_MITSUBA.tolist()),
+        "sampler": {"type": "independent", "sample_count": 1},
+        "film": {"type": "hdrfilm", "width": width, "height": height, "pixel_format": "rgba", "rfilter": {"type": "box"}},
+    }
+
+
 class TrainingScene:
     """A Mitsuba scene of one mesh in camera space, for the torch bridge.
 
@@ -71,22 +86,7 @@ class TrainingScene:
             {
                 "type": "scene",
                 "integrator": {"type": INTEGRATOR_BY_MODE[self.mode], "silhouette_samples": key.silhouette_samples},
-                "sensor": {
-                    "type": "perspective",
-                    "fov": key.fov_deg,
-                    "fov_axis": "x",
-                    "near_clip": 0.01,
-                    "far_clip": 1e4,
-                    "to_world": mi.ScalarTransform4f(_OPENCV_TO_MITSUBA.tolist()),
-                    "sampler": {"type": "independent", "sample_count": 1},
-                    "film": {
-                        "type": "hdrfilm",
-                        "width": key.width,
-                        "height": key.height,
-                        "pixel_format": "rgba",
-                        "rfilter": {"type": "box"},
-                    },
-                },
+                "sensor": camera_space_sensor(key.width, key.height, key.fov_deg),
                 "object": mesh,
             }
         )
