@@ -4,7 +4,6 @@ RMS vertex error as a fraction of the mesh size (longest side of the rest
 mesh's bounding box). Run with -s to see the figures.
 """
 
-from pathlib import Path
 
 import numpy as np
 import pytest

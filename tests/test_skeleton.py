@@ -1,6 +1,5 @@
 """The quadruped bone heuristic on the real horse rest mesh, and its failure modes."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest

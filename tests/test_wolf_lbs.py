@@ -1,6 +1,5 @@
 """The project's LBS reproduces the libigl wolf rig's posed meshes (real ground truth)."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest

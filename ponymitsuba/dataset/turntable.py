@@ -22,7 +22,6 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from ponymitsuba.dataset.jobs import Shard, prepare_job_dir, progress_bar, single_threaded_torch
