@@ -268,7 +268,9 @@ def _pieces(motions: Any, piece: int | None, name: str) -> list[np.ndarray]:
     else:
         arr = _to_numpy(motions)
         if arr.ndim != 4:
-            raise InputError(f"{name}: expected a list of (K, J, 2) or an (M, K, J, 2) array, got {arr.shape}")
+            raise InputError(
+                f"{name}: expected a list of (K, J, 2) or an (M, K, J, 2) array, got {arr.shape}"
+            )
         items = list(arr)
     out: list[np.ndarray] = []
     for m in items:

@@ -130,9 +130,8 @@ def test_pck_frames_with_per_frame_boxes_and_per_keypoint():
     per = pck_per_keypoint(preds, targets, vis, boxes)
     assert per[:3] == pytest.approx([1.0, 1.0, 0.5])
     assert np.isnan(per[3])  # never visible
-    assert pck(torch.tensor(preds), torch.tensor(targets), torch.tensor(vis), boxes) == pytest.approx(
-        5.0 / 6.0
-    )
+    got = pck(torch.tensor(preds), torch.tensor(targets), torch.tensor(vis), boxes)
+    assert got == pytest.approx(5.0 / 6.0)
 
 
 def test_pck_errors():
@@ -191,9 +190,8 @@ def test_motion_distance_translation_and_scale_invariant():
 def test_mcd_identical_sets_is_zero():
     motions = [_random_motion(s) for s in range(3)]
     assert motion_chamfer_distance(motions, motions) == pytest.approx(0.0, abs=1e-12)
-    assert motion_chamfer_distance(np.stack(motions), [m * 2 + 1 for m in motions]) == pytest.approx(
-        0.0, abs=1e-12
-    )
+    scaled = [m * 2 + 1 for m in motions]
+    assert motion_chamfer_distance(np.stack(motions), scaled) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_mcd_asymmetric_min_structure():
