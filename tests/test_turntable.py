@@ -136,6 +136,11 @@ def test_killed_run_resumes_without_duplicates_or_truncated_files(tmp_path):
     subprocess.run(reference_args, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     resumed, reference = _tree(out), _tree(tmp_path / "reference")
     assert resumed.keys() == reference.keys()  # no temporaries, no duplicates
+    # And this long-lived test process, after everything the suite did before,
+    # renders the same bytes (pymeshlab's carried-over filter state once broke this).
+    run_turntable(TurntableConfig(azimuth_steps=12, resolution=64, spp=64), tmp_path / "in_process", show_progress=False)
+    in_process = _tree(tmp_path / "in_process")
+    assert [k for k in reference if in_process[k] != reference[k]] == []
     differing = [k for k in reference if resumed[k] != reference[k]]
     detail = []
     for k in differing[:2]:
