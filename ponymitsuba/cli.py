@@ -7,6 +7,7 @@ Subcommands:
     ponymitsuba render turntable [MESH] --out DIR   N views: EXR (RGBA, depth, normals), PNG, masks, transforms.json
     ponymitsuba render video --out DIR      one articulated clip (gait, motion file or mesh sequence) + ground truth
     ponymitsuba render dataset --out DIR    a training set of clips (--clips N --frames T)
+    ponymitsuba fit --data CLIP --out DIR   fit one clip through the Mitsuba mask losses (first version)
     ponymitsuba bench render [--json]       renderer benchmark (ratios against a baseline in the same run)
 """
 
@@ -102,6 +103,17 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("--background-images", default=None)
     _add_job_options(dataset)
     dataset.set_defaults(func=_run_dataset)
+
+    fit = sub.add_parser("fit", help="fit one clip (frames + masks) through the Mitsuba mask losses")
+    fit.add_argument("--data", required=True, help="clip folder (SPEC/public layout or DAVIS)")
+    fit.add_argument("--mesh", default="builtin:0", help="instance mesh, or builtin[:SEED] (default builtin:0)")
+    fit.add_argument("--out", required=True)
+    fit.add_argument("--resolution", type=int, default=128)
+    fit.add_argument("--frames", type=int, default=None, help="fit only the first N frames")
+    fit.add_argument("--steps", type=int, nargs=2, default=[80, 60], metavar=("COARSE", "FINE"))
+    fit.add_argument("--no-rig-refinement", action="store_true")
+    fit.add_argument("--quiet", action="store_true")
+    fit.set_defaults(func=_run_fit)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     from ponymitsuba.bench import render as bench_render
@@ -203,6 +215,15 @@ def _run_dataset(args) -> int:
     summary = run_dataset(cfg, args.out, Shard.parse(args.shard), args.workers, args.overwrite, show_progress=not args.quiet)
     rate = summary["rendered"] * cfg.frames / summary["seconds"] if summary["rendered"] and summary["seconds"] > 0 else 0.0
     print(f"dataset: rendered {summary['rendered']} clip(s), {summary['skipped']} already done, {rate:.2f} frames/s -> {args.out}")
+    return 0
+
+
+def _run_fit(args) -> int:
+    from ponymitsuba.train.fit import FitConfig, fit_clip
+
+    cfg = FitConfig(resolution=args.resolution, frames=args.frames, coarse_steps=args.steps[0], fine_steps=args.steps[1], refine_rig=not args.no_rig_refinement)
+    metrics = fit_clip(args.data, args.mesh, args.out, cfg, show_progress=not args.quiet)
+    print(f"fit: mask IoU {metrics['mask_iou']:.3f} over {metrics['frames']} frames in {metrics['seconds']:.0f} s -> {args.out}")
     return 0
 
 

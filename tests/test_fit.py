@@ -1,0 +1,48 @@
+"""`ponymitsuba fit` (first version): a synthetic clip of a known animal is fitted through the mask losses."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ponymitsuba.dataset.video import VideoConfig, run_video
+from ponymitsuba.mesh.io import load_mesh
+from ponymitsuba.train.fit import FitConfig, fit_clip
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fit")
+    run_video(VideoConfig(gait="walk", frames=3, resolution=96, spp=4, seed=2), root / "clip")
+    mesh = json.loads((root / "clip" / "ground_truth.json").read_text())["source"]["mesh"]
+    cfg = FitConfig(resolution=64, coarse_resolution=48, hypotheses=4, hypothesis_steps=15, coarse_steps=40, fine_steps=25)
+    metrics = fit_clip(root / "clip", mesh, root / "out", cfg, show_progress=False)
+    return root, mesh, metrics
+
+
+def test_fit_reaches_the_masks(fitted):
+    _, _, metrics = fitted
+    # The short CI schedule at 64 px reached 0.57 (the default schedule at 128 px: 0.79 on a
+    # 4-frame clip); the starting pose scores 0.15.
+    assert metrics["mask_iou"] > 0.5, metrics
+
+
+def test_poses_project_the_written_meshes_onto_the_full_frame_masks(fitted):
+    root, mesh, _ = fitted
+    poses = json.loads((root / "out" / "poses.json").read_text())
+    assert len(poses["frames"]) == 3
+    for record in poses["frames"]:
+        frame = record["frame"]
+        posed = load_mesh(root / "out" / "meshes" / f"{frame:07d}.ply")
+        assert posed.num_vertices > 1000  # the input mesh, every vertex
+        homo = np.concatenate([posed.vertices, np.ones((posed.num_vertices, 1))], 1) @ np.array(record["projection"]).T
+        uv = homo[:, :2] / homo[:, 2:3]
+        mask = np.asarray(Image.open(root / "clip" / f"{frame:07d}_mask.png")) >= 128
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < 96) & (uv[:, 1] >= 0) & (uv[:, 1] < 96)
+        assert inside.mean() > 0.95
+        px = uv[inside].astype(int)
+        assert mask[px[:, 1], px[:, 0]].mean() > 0.7  # the posed vertices land on the animal in the original frame
+    metrics = json.loads((root / "out" / "metrics.json").read_text())
+    assert len(metrics["mask_iou_per_frame"]) == 3
+    assert len(list((root / "out" / "overlays").glob("*.png"))) == 3
