@@ -20,7 +20,7 @@ import numpy as np
 
 from ponymitsuba.backend import mitsuba
 from ponymitsuba.errors import InputError
-from ponymitsuba.scenes.training import camera_space_sensor
+from ponymitsuba.scenes.training import camera_space_sensor, write_frame_params
 
 KEY_VERTICES = "object.vertex_positions"
 KEY_ALBEDO = "object.vertex_albedo"
@@ -134,17 +134,10 @@ class PbrScene:
 
     def set_frame(self, vertices: np.ndarray, light=None, albedo: np.ndarray | None = None, grad: bool = True, normals: np.ndarray | None = None) -> dict:
         mi = mitsuba()
-        import drjit as dr
-
         written = {KEY_VERTICES: mi.Float(np.ascontiguousarray(vertices, dtype=np.float32).ravel())}
         if albedo is not None:
             written[KEY_ALBEDO] = mi.Float(np.ascontiguousarray(albedo, dtype=np.float32).ravel())
-        for key, value in written.items():
-            if grad:
-                dr.enable_grad(value)
-            self.params[key] = value
-        if normals is not None:  # written with the positions, Mitsuba keeps them instead of recomputing
-            self.params["object.vertex_normals"] = mi.Float(np.ascontiguousarray(normals, dtype=np.float32).ravel())
+        write_frame_params(self.params, written, grad, normals)
         if light is not None:
             direction, ambient, diffuse = light
             if self.options.sun:

@@ -53,6 +53,23 @@ def camera_space_sensor(width: int, height: int, fov_deg: float) -> dict:
     }
 
 
+def write_frame_params(params, written: dict, grad: bool, normals: np.ndarray | None) -> None:
+    """Write `written` (key -> drjit value) into `params`, tracking gradients if `grad`.
+
+    Host-computed `normals` are written with the positions: Mitsuba then keeps
+    them instead of recomputing its own (deterministic renders).
+    """
+    mi = mitsuba()
+    import drjit as dr
+
+    for key, value in written.items():
+        if grad:
+            dr.enable_grad(value)
+        params[key] = value
+    if normals is not None:
+        params["object.vertex_normals"] = mi.Float(np.ascontiguousarray(normals, dtype=np.float32).ravel())
+
+
 class TrainingScene:
     """A Mitsuba scene of one mesh in camera space, for the torch bridge.
 
@@ -107,8 +124,6 @@ class TrainingScene:
         variables written, by key, for reading their gradients after a backward pass.
         """
         mi = mitsuba()
-        import drjit as dr
-
         written = {KEY_VERTICES: mi.Float(np.ascontiguousarray(vertices, dtype=np.float32).ravel())}
         if self.mode == "shading":
             if light is not None:
@@ -118,12 +133,7 @@ class TrainingScene:
                 written[KEY_DIFFUSE] = mi.Float(float(diffuse))
             if albedo is not None:
                 written[KEY_ALBEDO] = mi.Float(np.ascontiguousarray(albedo, dtype=np.float32).ravel())
-        for key, value in written.items():
-            if grad:
-                dr.enable_grad(value)
-            self.params[key] = value
-        if normals is not None:  # written with the positions, Mitsuba keeps them instead of recomputing
-            self.params["object.vertex_normals"] = mi.Float(np.ascontiguousarray(normals, dtype=np.float32).ravel())
+        write_frame_params(self.params, written, grad, normals)
         self.params.update()
         self.generation += 1
         return {key: self.params[key] for key in written}
