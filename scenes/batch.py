@@ -16,6 +16,7 @@ import math
 import numpy as np
 
 from ponymitsuba.backend import mitsuba
+from ponymitsuba.scenes.training import empty_mesh
 
 
 def object_key(frame: int) -> str:
@@ -37,22 +38,13 @@ class BatchScene:
 
     def __init__(self, faces: np.ndarray, num_vertices: int, frames: int, with_albedo: bool):
         mi = mitsuba()
-        import drjit as dr
 
         self.frames = frames
         self.num_vertices = num_vertices
         self.with_albedo = with_albedo
-        faces_u32 = dr.ravel(mi.Vector3u(np.ascontiguousarray(faces, dtype=np.uint32).T))
         scene = {"type": "scene"}
         for b in range(frames):
-            mesh = mi.Mesh(object_key(b), vertex_count=num_vertices, face_count=len(faces), has_vertex_normals=with_albedo)
-            params = mi.traverse(mesh)
-            params["faces"] = faces_u32
-            params["vertex_positions"] = mi.Float(np.zeros(3 * num_vertices, dtype=np.float32))
-            params.update()
-            if with_albedo:
-                mesh.add_attribute("vertex_albedo", 3, mi.Float(np.full(3 * num_vertices, 0.5, dtype=np.float32)))
-            scene[object_key(b)] = mesh
+            scene[object_key(b)] = empty_mesh(object_key(b), faces, num_vertices, normals=with_albedo, albedo=with_albedo)
         self.scene = mi.load_dict(scene)
         self.shapes = list(self.scene.shapes())
         order = {shape.id(): shape for shape in self.shapes}

@@ -20,7 +20,7 @@ import numpy as np
 
 from ponymitsuba.backend import mitsuba
 from ponymitsuba.errors import InputError
-from ponymitsuba.scenes.training import camera_space_sensor, write_frame_params
+from ponymitsuba.scenes.training import camera_space_sensor, empty_mesh, write_frame_params
 
 KEY_VERTICES = "object.vertex_positions"
 KEY_ALBEDO = "object.vertex_albedo"
@@ -92,16 +92,10 @@ class PbrScene:
 
     def __init__(self, key, faces: np.ndarray, options: PbrOptions):
         mi = mitsuba()
-        import drjit as dr
 
         options.validate()
         self.options = options
-        mesh = mi.Mesh("object", vertex_count=key.num_vertices, face_count=faces.shape[0], has_vertex_normals=True)
-        mesh_params = mi.traverse(mesh)
-        mesh_params["faces"] = dr.ravel(mi.Vector3u(np.ascontiguousarray(faces, dtype=np.uint32).T))
-        mesh_params["vertex_positions"] = mi.Float(np.zeros(3 * key.num_vertices, dtype=np.float32))
-        mesh_params.update()
-        mesh.add_attribute("vertex_albedo", 3, mi.Float(np.full(3 * key.num_vertices, 0.5, dtype=np.float32)))
+        mesh = empty_mesh("object", faces, key.num_vertices, normals=True, albedo=True)
         colour = {"type": "mesh_attribute", "name": "vertex_albedo"}
         if options.bsdf == "diffuse":
             bsdf = {"type": "twosided", "material": {"type": "diffuse", "reflectance": colour}}

@@ -53,6 +53,25 @@ def camera_space_sensor(width: int, height: int, fov_deg: float) -> dict:
     }
 
 
+def empty_mesh(name: str, faces: np.ndarray, num_vertices: int, normals: bool, albedo: bool):
+    """A Mitsuba mesh with the given faces and zero positions, to be posed by `params`.
+
+    normals: smooth vertex normals (recomputed from the positions on update).
+    albedo: a per-vertex ``vertex_albedo`` attribute (0.5 grey).
+    """
+    mi = mitsuba()
+    import drjit as dr
+
+    mesh = mi.Mesh(name, vertex_count=num_vertices, face_count=len(faces), has_vertex_normals=normals)
+    params = mi.traverse(mesh)
+    params["faces"] = dr.ravel(mi.Vector3u(np.ascontiguousarray(faces, dtype=np.uint32).T))
+    params["vertex_positions"] = mi.Float(np.zeros(3 * num_vertices, dtype=np.float32))
+    params.update()
+    if albedo:
+        mesh.add_attribute("vertex_albedo", 3, mi.Float(np.full(3 * num_vertices, 0.5, dtype=np.float32)))
+    return mesh
+
+
 def write_frame_params(params, written: dict, grad: bool, normals: np.ndarray | None) -> None:
     """Write `written` (key -> drjit value) into `params`, tracking gradients if `grad`.
 
@@ -84,7 +103,6 @@ class TrainingScene:
 
     def __init__(self, key: SceneKey, faces: np.ndarray):
         mi = mitsuba()
-        import drjit as dr
 
         import ponymitsuba.integrators  # noqa: F401  (registers the integrators)
 
@@ -92,13 +110,7 @@ class TrainingScene:
             raise ValueError(f"unknown render mode {key.mode!r}; choose one of {sorted(INTEGRATOR_BY_MODE)}")
         self.key = key
         self.mode = key.mode
-        mesh = mi.Mesh("object", vertex_count=key.num_vertices, face_count=faces.shape[0], has_vertex_normals=True)
-        mesh_params = mi.traverse(mesh)
-        mesh_params["faces"] = dr.ravel(mi.Vector3u(np.ascontiguousarray(faces, dtype=np.uint32).T))
-        mesh_params["vertex_positions"] = mi.Float(np.zeros(3 * key.num_vertices, dtype=np.float32))
-        mesh_params.update()
-        if self.mode == "shading":
-            mesh.add_attribute("vertex_albedo", 3, mi.Float(np.full(3 * key.num_vertices, 0.5, dtype=np.float32)))
+        mesh = empty_mesh("object", faces, key.num_vertices, normals=True, albedo=self.mode == "shading")
         self.scene = mi.load_dict(
             {
                 "type": "scene",

@@ -160,7 +160,6 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
     from ponymitsuba.data.clips import ClipDataConfig, load_sequence
     from ponymitsuba.dataset.jobs import progress_bar
     from ponymitsuba.instance import prepare_instance
-    from ponymitsuba.metrics import mask_iou
 
     cfg = cfg or FitConfig()
     torch.manual_seed(cfg.seed)
