@@ -8,6 +8,7 @@ Subcommands:
     ponymitsuba render video --out DIR      one articulated clip (gait, motion file or mesh sequence) + ground truth
     ponymitsuba render dataset --out DIR    a training set of clips (--clips N --frames T)
     ponymitsuba fit --data CLIP --out DIR   fit one clip through the Mitsuba mask losses (first version)
+    ponymitsuba train --config NAME --data DIR --out RUN   train a stage (resume, TensorBoard, torchrun)
     ponymitsuba bench render [--json]       renderer benchmark (ratios against a baseline in the same run)
 """
 
@@ -114,6 +115,17 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--no-rig-refinement", action="store_true")
     fit.add_argument("--quiet", action="store_true")
     fit.set_defaults(func=_run_fit)
+
+    train = sub.add_parser("train", help="train a stage (checkpoints, --resume, TensorBoard; works under torchrun)")
+    train.add_argument("--config", default=None, help="a preset name (e.g. toy) or a saved config.json / run folder (default with --resume: RUN/config.json)")
+    train.add_argument("--data", default=None, help="the stage's data folder (the toy stage needs none)")
+    train.add_argument("--out", default=None, help="run folder: config.json, losses.jsonl, tensorboard/, checkpoints/")
+    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting, e.g. --set trainer.steps=2 (repeatable; VALUE is JSON, else a string)")
+    train.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint (only trainer.steps may change)")
+    train.add_argument("--overwrite", action="store_true", help="delete the run in --out and start again")
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
+    train.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    train.set_defaults(func=_run_train)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     from ponymitsuba.bench import render as bench_render
@@ -224,6 +236,44 @@ def _run_fit(args) -> int:
     cfg = FitConfig(resolution=args.resolution, frames=args.frames, coarse_steps=args.steps[0], fine_steps=args.steps[1], refine_rig=not args.no_rig_refinement)
     metrics = fit_clip(args.data, args.mesh, args.out, cfg, show_progress=not args.quiet)
     print(f"fit: mask IoU {metrics['mask_iou']:.3f} over {metrics['frames']} frames in {metrics['seconds']:.0f} s -> {args.out}")
+    return 0
+
+
+def _run_train(args) -> int:
+    import signal
+    from pathlib import Path
+
+    from ponymitsuba.config import apply_overrides, config_to_json, load_config
+    from ponymitsuba.errors import InputError
+
+    spec = args.config
+    if spec is None:
+        if not (args.resume and args.out):
+            raise InputError("--config is required: a preset name (e.g. toy) or a config.json")
+        spec = Path(args.out) / "config.json"
+    config = apply_overrides(load_config(spec), args.set)
+    if args.print_config:
+        print(config_to_json(config), end="")
+        return 0
+    if not args.out:
+        raise InputError("--out RUN is required (the run folder)")
+    from ponymitsuba.train.trainer import train
+
+    summary = train(config, args.data, args.out, resume=args.resume, show_progress=not args.quiet, overwrite=args.overwrite)
+    if summary["rank"] != 0:
+        return 0
+    if summary["interrupted"]:
+        data = f" --data {args.data}" if args.data else ""
+        print(f"train: stopped by {summary['interrupted']} after step {summary['final_step']}; checkpoint {summary['checkpoint']}\n"
+              f"train: resume with: ponymitsuba train --out {args.out}{data} --resume   (under torchrun: the same torchrun command)",
+              file=sys.stderr)
+        number = getattr(signal, str(summary["interrupted"]), signal.SIGTERM)
+        return 128 + int(number)
+    metrics = ", ".join(f"{k} {v:.4g}" for k, v in summary["eval"].items())
+    loss = "n/a" if summary["final_loss"] is None else f"{summary['final_loss']:.4g}"
+    print(f"train: {summary['stage']} steps {summary['start_step']} -> {summary['final_step']}, final loss {loss}"
+          f"{', eval ' + metrics if metrics else ''}, {summary['steps_per_second']:.1f} steps/s, "
+          f"{summary['world_size']} process(es) -> {args.out}")
     return 0
 
 

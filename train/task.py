@@ -22,7 +22,10 @@ from typing import Callable
 
 import torch
 
-__all__ = ["ExperimentConfig", "StepOutput", "TrainTask", "TrainerConfig", "preset", "preset_names", "register_preset", "register_task", "task_for"]
+__all__ = [
+    "ExperimentConfig", "StepOutput", "TrainTask", "TrainerConfig", "config_class_for", "preset", "preset_names",
+    "register_preset", "register_task", "stage_names", "task_for",
+]
 
 
 @dataclass
@@ -133,6 +136,7 @@ class TrainTask(abc.ABC):
 
 _PRESETS: dict[str, Callable[[], ExperimentConfig]] = {}
 _TASKS: dict[str, Callable[[ExperimentConfig], TrainTask]] = {}
+_CONFIG_CLASSES: dict[str, type[ExperimentConfig]] = {}
 
 
 def register_preset(name: str, factory: Callable[[], ExperimentConfig]) -> None:
@@ -140,16 +144,22 @@ def register_preset(name: str, factory: Callable[[], ExperimentConfig]) -> None:
     _PRESETS[name] = factory
 
 
-def register_task(stage: str, factory: Callable[[ExperimentConfig], TrainTask]) -> None:
-    """Make `factory(config)` the TrainTask of configs whose `stage` is `stage`."""
+def register_task(stage: str, factory: Callable[[ExperimentConfig], TrainTask], config_class: type[ExperimentConfig] | None = None) -> None:
+    """Make `factory(config)` the TrainTask of configs whose `stage` is `stage`.
+
+    config_class: the stage's ExperimentConfig subclass, which a saved config.json with this
+    `stage` is read into (`ponymitsuba.config`); default: the class of the stage's presets.
+    """
     _TASKS[stage] = factory
+    if config_class is not None:
+        _CONFIG_CLASSES[stage] = config_class
 
 
 def _load_builtin_stages() -> None:
     # Stages register themselves on import; importing here keeps the trainer free of stage imports.
     import importlib
 
-    for module in ("ponymitsuba.train.stage1",):
+    for module in ("ponymitsuba.train.toy", "ponymitsuba.train.stage1"):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as err:  # a stage not written yet must not break the others
@@ -160,6 +170,22 @@ def _load_builtin_stages() -> None:
 def preset_names() -> list[str]:
     _load_builtin_stages()
     return sorted(_PRESETS)
+
+
+def stage_names() -> list[str]:
+    _load_builtin_stages()
+    return sorted(_TASKS)
+
+
+def config_class_for(stage: str) -> type[ExperimentConfig] | None:
+    """The config class of `stage`: the one given to `register_task`, else the class of its presets."""
+    _load_builtin_stages()
+    if stage in _CONFIG_CLASSES:
+        return _CONFIG_CLASSES[stage]
+    classes = {type(cfg) for cfg in (factory() for factory in _PRESETS.values()) if cfg.stage == stage}
+    if len(classes) > 1:
+        raise TypeError(f"stage {stage!r} has presets of several config classes; pass config_class= to register_task")
+    return classes.pop() if classes else None
 
 
 def preset(name: str) -> ExperimentConfig:
