@@ -168,6 +168,10 @@ def test_dt_hand_computed(tmp_path):
         assert frame.dt[50, 25 - k] == pytest.approx(k / 100)
     assert frame.dt[20, 20] == pytest.approx(math.sqrt(50) / 100)
     assert frame.dt[50, 50] == 0
+    for k in range(5):  # k pixels right of the square's left column: k + 1 from the background column 24
+        assert frame.dt_inside[50, 25 + k] == pytest.approx((k + 1) / 100)
+    assert frame.dt_inside[50, 50] == pytest.approx(25 / 100)  # columns 25..74: column 75 is 25 away
+    assert frame.dt_inside[20, 20] == 0 and frame.flipped().dt_inside[50, 74 - 2] == pytest.approx(3 / 100)
     assert np.allclose(frame.image, srgb8_to_linear(np.array([128, 128, 128])), atol=1e-6)
 
 

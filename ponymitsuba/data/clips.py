@@ -32,9 +32,13 @@ keeps the same crop box; mapping back first mirrors ``u -> R - u``
 
 Image values are linear RGB in [0, 1] (sRGB decoded with colour-science);
 masks are {0, 1}; ``dt`` is the distance transform of the target mask's
-background (SPEC section 5's "DT(target), DT / image size"): for each
-background pixel the Euclidean distance, in crop pixels, to the nearest
-foreground pixel, divided by R; 0 on the foreground.
+background: for each background pixel the Euclidean distance, in crop
+pixels, to the nearest foreground pixel, divided by R; 0 on the foreground.
+``dt_inside`` is its mirror image: each foreground pixel's distance to the
+nearest background pixel (the padding past the frame counts as background),
+/ R; 0 on the background. The inverse-DT loss (`ponymitsuba.losses`) uses
+both: predicted foreground is penalised by ``dt``, missed foreground by
+``dt_inside``.
 
 Bad input (missing folder, no frames, an rgb without mask or a mask without
 rgb, a corrupt image, mismatched sizes, an empty mask, a malformed box file)
@@ -405,6 +409,8 @@ class Frame:
     """(R, R) float32 in {0, 1}."""
     dt: np.ndarray
     """(R, R) float32: distance of each background pixel to the nearest foreground pixel / R; 0 on the foreground."""
+    dt_inside: np.ndarray
+    """(R, R) float32: distance of each foreground pixel to the nearest background pixel / R; 0 on the background."""
     crop_box: np.ndarray
     """(3,) float64 (x0, y0, side) in full-frame pixels: crop (u, v) -> (x0 + u side / R, y0 + v side / R)."""
     full_size: tuple[int, int]
@@ -428,6 +434,7 @@ class Frame:
             image=np.ascontiguousarray(self.image[:, ::-1]),
             mask=np.ascontiguousarray(self.mask[:, ::-1]),
             dt=np.ascontiguousarray(self.dt[:, ::-1]),
+            dt_inside=np.ascontiguousarray(self.dt_inside[:, ::-1]),
             is_flipped=not self.is_flipped,
         )
 
@@ -527,10 +534,14 @@ class Sequence:
         if not mask.any():  # a sliver thinner than a crop pixel: keep its densest pixel
             mask.flat[int(np.argmax(coverage))] = True
         dt = (ndimage.distance_transform_edt(~mask) / R).astype(np.float32)
+        # The crop is padded past the frame's border, so the interior distance is to the nearest
+        # background pixel of the crop (the padding counts as background).
+        dt_inside = (ndimage.distance_transform_edt(np.pad(mask, 1))[1:-1, 1:-1] / R).astype(np.float32)
         return Frame(
             image=image.astype(np.float32),
             mask=mask.astype(np.float32),
             dt=dt,
+            dt_inside=dt_inside,
             crop_box=box,
             full_size=files.full_size,
             index=files.index,
@@ -621,8 +632,9 @@ def sequence_folders(root: str | os.PathLike) -> list[Path]:
 class ClipDataset(torch.utils.data.Dataset):
     """All clips of all sequences, as dicts of stacked tensors.
 
-    Item keys: ``images`` [K, 3, R, R] float32, ``masks`` / ``dts`` [K, 1, R, R]
-    float32, ``crop_boxes`` [K, 3] float32 (x0, y0, side), ``full_sizes`` [K, 2]
+    Item keys: ``images`` [K, 3, R, R] float32, ``masks`` / ``dts`` / ``dts_inside`` [K, 1, R, R]
+    float32 (``dts``: background pixels' distance to the mask; ``dts_inside``: mask pixels' distance
+    to the background; both / R), ``crop_boxes`` [K, 3] float32 (x0, y0, side), ``full_sizes`` [K, 2]
     int64 (W, H), ``frame_indices`` [K] int64, ``flipped`` bool scalar (the
     whole clip is mirrored; map crop points back with flipped=True),
     ``sequence`` (folder name) and ``clip`` (the item's index).
@@ -671,6 +683,7 @@ class ClipDataset(torch.utils.data.Dataset):
             "images": torch.from_numpy(np.stack([f.image.transpose(2, 0, 1) for f in frames])),
             "masks": torch.from_numpy(np.stack([f.mask[None] for f in frames])),
             "dts": torch.from_numpy(np.stack([f.dt[None] for f in frames])),
+            "dts_inside": torch.from_numpy(np.stack([f.dt_inside[None] for f in frames])),
             "crop_boxes": torch.from_numpy(np.stack([f.crop_box for f in frames]).astype(np.float32)),
             "full_sizes": torch.tensor([f.full_size for f in frames], dtype=torch.int64),
             "frame_indices": torch.tensor([f.index for f in frames], dtype=torch.int64),
