@@ -7,9 +7,10 @@ Subcommands:
     ponymitsuba render turntable [MESH] --out DIR   N views: EXR (RGBA, depth, normals), PNG, masks, transforms.json
     ponymitsuba render video --out DIR      one articulated clip (gait, motion file or mesh sequence) + ground truth
     ponymitsuba render dataset --out DIR    a training set of clips (--clips N --frames T)
-    ponymitsuba fit --data CLIP --out DIR   fit one clip through the Mitsuba mask losses (first version)
+    ponymitsuba fit --data CLIP --out DIR   fit one clip (pose, articulation, light, albedo) through the Mitsuba losses
     ponymitsuba train --config NAME --data DIR --out RUN   train a stage (resume, TensorBoard, torchrun)
     ponymitsuba bench render [--json]       renderer benchmark (ratios against a baseline in the same run)
+    ponymitsuba bench train [--json]        stage-1 training step: seconds per step, peak RSS, Mitsuba's share
 """
 
 from __future__ import annotations
@@ -105,14 +106,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_job_options(dataset)
     dataset.set_defaults(func=_run_dataset)
 
-    fit = sub.add_parser("fit", help="fit one clip (frames + masks) through the Mitsuba mask losses")
+    fit = sub.add_parser("fit", help="fit one clip (frames + masks) through the Mitsuba mask, inverse-DT and shading losses")
     fit.add_argument("--data", required=True, help="clip folder (SPEC/public layout or DAVIS)")
-    fit.add_argument("--mesh", default="builtin:0", help="instance mesh, or builtin[:SEED] (default builtin:0)")
-    fit.add_argument("--out", required=True)
-    fit.add_argument("--resolution", type=int, default=128)
+    fit.add_argument("--mesh", default="builtin:0", help="instance mesh (cleaned and rigged here), or builtin[:SEED] whose proportions are fitted too (default builtin:0)")
+    fit.add_argument("--out", required=True, help="output folder: poses.json, meshes/, overlays/ + overlays.mp4, metrics.json")
+    fit.add_argument("--resolution", type=int, default=128, help="crop size of the fine stage (the coarse stages use half)")
     fit.add_argument("--frames", type=int, default=None, help="fit only the first N frames")
-    fit.add_argument("--steps", type=int, nargs=2, default=[80, 60], metavar=("COARSE", "FINE"))
+    fit.add_argument("--frame-fov", type=float, default=25.0, help="horizontal field of view of the original frames, degrees (default 25)")
+    fit.add_argument("--mask-only", action="store_true", help="no RGB loss (no light or albedo): masks only")
     fit.add_argument("--no-rig-refinement", action="store_true")
+    fit.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any FitConfig field, e.g. --set fine_steps=200 (repeatable)")
     fit.add_argument("--quiet", action="store_true")
     fit.set_defaults(func=_run_fit)
 
@@ -133,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     render_bench = bench.add_parser("render", help="differentiable renderer vs the torch reference on a 10-frame clip")
     bench_render.add_arguments(render_bench)
     render_bench.set_defaults(func=bench_render.main)
+    from ponymitsuba.bench import train as bench_train
+
+    train_bench = bench.add_parser("train", help="stage-1 quick preset: seconds per step, peak RSS, Mitsuba's share (1 clip x 10 frames, 128 px)")
+    bench_train.add_arguments(train_bench)
+    train_bench.set_defaults(func=bench_train.main)
 
     mesh = sub.add_parser("mesh", help="instance mesh tools").add_subparsers(dest="mesh_command", required=True)
     clean = mesh.add_parser("clean", help="clean a mesh and print what changed")
@@ -231,11 +239,17 @@ def _run_dataset(args) -> int:
 
 
 def _run_fit(args) -> int:
+    from ponymitsuba.config import apply_overrides
     from ponymitsuba.train.fit import FitConfig, fit_clip
 
-    cfg = FitConfig(resolution=args.resolution, frames=args.frames, coarse_steps=args.steps[0], fine_steps=args.steps[1], refine_rig=not args.no_rig_refinement)
+    cfg = FitConfig(resolution=args.resolution, coarse_resolution=max(16, args.resolution // 2), frames=args.frames,
+                    frame_fov_deg=args.frame_fov, rgb_weight=0.0 if args.mask_only else FitConfig.rgb_weight,
+                    refine_rig=not args.no_rig_refinement)
+    cfg = apply_overrides(cfg, args.set)
     metrics = fit_clip(args.data, args.mesh, args.out, cfg, show_progress=not args.quiet)
-    print(f"fit: mask IoU {metrics['mask_iou']:.3f} over {metrics['frames']} frames in {metrics['seconds']:.0f} s -> {args.out}")
+    scored = metrics.get("from_files")
+    extra = f"; from the written files: mask IoU {scored['mask_iou']:.3f}, PCK@0.1 {scored['pck@0.1']:.3f}" if scored and "pck@0.1" in scored else ""
+    print(f"fit: mask IoU {metrics['mask_iou']:.3f} over {metrics['frames']} frames in {metrics['seconds']:.0f} s{extra} -> {args.out}")
     return 0
 
 

@@ -80,6 +80,11 @@ def score_fit(fit_dir: str | Path, clip_dir: str | Path) -> dict:
         height, width = gt_mask.shape
         ious.append(mask_iou(rasterise_silhouette(uv, mesh.faces, width, height), gt_mask))
         if landmarks is not None:
+            if max(landmarks["vertex_ids"]) >= mesh.num_vertices:
+                raise InputError(f"the ground truth's landmarks index vertices up to {max(landmarks['vertex_ids'])}, but the fit's mesh has "
+                                 f"{mesh.num_vertices}: the clip was rendered from another mesh", fit_dir / "meshes" / f"{frame:07d}.ply")
+            if not 0 <= frame < len(landmarks["keypoints_2d"]):
+                raise InputError(f"frame {frame} has no ground-truth landmarks", truth_path)
             keypoints = np.asarray(landmarks["keypoints_2d"][frame], dtype=np.float64)
             predicted.append(uv[np.asarray(landmarks["vertex_ids"])])
             target.append(keypoints[:, :2])

@@ -16,7 +16,7 @@ def fitted(tmp_path_factory):
     root = tmp_path_factory.mktemp("fit")
     run_video(VideoConfig(gait="walk", frames=3, resolution=96, spp=4, seed=2), root / "clip")
     mesh = json.loads((root / "clip" / "ground_truth.json").read_text())["source"]["mesh"]
-    cfg = FitConfig(resolution=64, coarse_resolution=48, hypotheses=4, hypothesis_steps=15, coarse_steps=40, fine_steps=25)
+    cfg = FitConfig(resolution=64, coarse_resolution=48, hypotheses=4, hypothesis_steps=15, candidates=1, candidate_steps=15, pose_library=False, coarse_steps=40, fine_steps=25)
     metrics = fit_clip(root / "clip", mesh, root / "out", cfg, show_progress=False)
     return root, mesh, metrics
 
@@ -46,3 +46,32 @@ def test_poses_project_the_written_meshes_onto_the_full_frame_masks(fitted):
     metrics = json.loads((root / "out" / "metrics.json").read_text())
     assert len(metrics["mask_iou_per_frame"]) == 3
     assert len(list((root / "out" / "overlays").glob("*.png"))) == 3
+
+
+def test_mirrored_legs_pose_the_mirror_image():
+    """Exchanging and mirroring the legs' rotations poses the mirror image (x -> -x) of a symmetric animal."""
+    import torch
+
+    from ponymitsuba.rig.rotations import constrain_articulation
+    from ponymitsuba.rig.skeleton import build_skeleton
+    from ponymitsuba.rig.skinning import posed_joints
+    from ponymitsuba.train.fit import mirrored_legs
+    from ponymitsuba.mesh.procedural import make_quadruped
+
+    vertices = make_quadruped().vertices
+    symmetric = np.concatenate([vertices, vertices * [-1.0, 1.0, 1.0]])
+    skeleton = build_skeleton(symmetric)
+    joints = skeleton.joints
+    mirror = torch.tensor([-1.0, 1.0, 1.0])
+    # Joint j's mirror partner: legs FL <-> FR and BL <-> BR (3 joints each from joint 9), spine joints themselves.
+    partner = list(range(9)) + [9 + 3 * {0: 3, 1: 2, 2: 1, 3: 0}[j // 3] + j % 3 for j in range(12)]
+    assert torch.allclose(joints * mirror, joints[partner], atol=1e-5)  # the rest skeleton is symmetric
+    raw = torch.zeros(20, 3)
+    raw[8:] = torch.randn(12, 3, generator=torch.Generator().manual_seed(0)) * 8.0
+    posed = posed_joints(joints, skeleton, constrain_articulation(raw))
+    posed_mirrored = posed_joints(joints, skeleton, constrain_articulation(mirrored_legs(raw, ("front", "back"))))
+    assert (posed - joints).abs().max() > 0.1  # the legs did move
+    assert torch.allclose(posed_mirrored, (posed * mirror)[partner], atol=1e-4)
+    only_front = posed_joints(joints, skeleton, constrain_articulation(mirrored_legs(raw, ("front",))))
+    back = list(range(12, 18))  # joints of the back legs (BL, BR)
+    assert torch.allclose(only_front[back], posed[back], atol=1e-6) and not torch.allclose(only_front, posed)

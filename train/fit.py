@@ -1,23 +1,35 @@
-"""`ponymitsuba fit`: test-time optimisation of one clip through the Mitsuba mask losses.
+"""`ponymitsuba fit`: test-time optimisation of one clip through the Mitsuba losses.
 
-A first version of the per-video fit of issue 5 (mask and inverse-distance-
-transform losses with temporal smoothness; shading, light and albedo are
-not fitted yet). Per frame it optimises the root pose and the bone
-rotations (through the SPEC constraint map), and per clip the rig
-refinement (joint offsets, skinning temperature) of the given instance. It
-works in crop space: every crop is seen by the SPEC camera (fov 25,
-distance 10), as in the public code, and the crop box maps the result back
-to the full frame.
+Per frame it optimises the root pose and the bone rotations (through the
+SPEC constraint map); per clip the light (direction, ambient, diffuse), the
+albedo, the rig refinement (joint offsets, skinning temperature) and, for
+the built-in animal, its proportions (a scale per body axis). Losses (SPEC
+section 5): mask L2, the two-sided inverse distance transform, RGB L1 on the
+intersection of the eroded masks (Mitsuba's Lambertian shading), temporal
+smoothness of the root pose and of the articulation velocities, and the
+articulation / rig regularisers. It works in crop space: every crop is seen
+by the SPEC camera (fov 25, distance 10) as in the public code, and the crop
+box maps the result back to the full frame.
 
-Schedule: for each of `hypotheses` initial azimuths (the public code's
-quadrants), a short coarse fit of the root pose alone; the best one then
-gets the full coarse fit and a fine fit at full resolution.
+Schedule, and why:
+1. headings: `hypotheses` initial yaws (the public code uses 4 quadrants),
+   each fitted briefly (root pose only, mask losses, coarse resolution);
+2. candidates: the `candidates` best headings and each one's depth-flipped
+   twin (the pose mirrored through the plane facing the camera: for a
+   left-right symmetric animal it casts the same orthographic silhouette,
+   with the legs' sides swapped, so the masks alone can barely tell them
+   apart). Each gets a short articulated fit with shading; the lowest loss
+   wins (perspective, occlusion order and shading separate the twins);
+3. the winner's coarse fit, then the fine fit at full resolution.
 
 Writes under --out: poses.json (per frame: root pose, bone rotations, and a
 3x4 `projection` from the posed mesh's homogeneous coordinates to
 full-frame pixels, u right, v down), meshes/<frame:07d>.ply (the input mesh
-posed, with its vertex count and order), overlays/<frame:07d>.png and
-metrics.json (mask IoU per frame against the clip's masks).
+posed, with its vertex count and order), overlays/<frame:07d>.png (the fit
+shaded over the full frame, the target mask's outline in green) and
+overlays.mp4, metrics.json (mask IoU per frame; with the clip's ground
+truth, the independent `fit_score` figures: mask IoU of the written meshes
+and PCK@0.1 of the landmarks).
 """
 
 from __future__ import annotations
@@ -37,97 +49,200 @@ from ponymitsuba.io.atomic import write_text_atomic
 
 @dataclass
 class FitConfig:
-    """How to fit one clip.
-
-    Attributes:
-        resolution: crop size of the fine stage (pixels).
-        coarse_resolution: crop size of the coarse stage.
-        hypotheses: initial azimuths tried (evenly spaced over 360 degrees).
-        hypothesis_steps: root-only steps per hypothesis.
-        coarse_steps / fine_steps: Adam steps of the two stages.
-        lr: Adam learning rate.
-        mask_weight / dt_weight: SPEC section 5 loss weights (10, 100).
-        smooth_weight: temporal smoothness of articulation and root pose.
-        articulation_weight: mean(xi^2) regulariser.
-        rig_weight: regulariser of the joint offsets.
-        refine_rig: optimise joint offsets and skinning temperature.
-        frames: first frames of the clip to fit (None = all).
-        seed: sample seed.
-    """
+    """How to fit one clip."""
 
     resolution: int = 128
+    """Crop size of the fine stage (pixels)."""
     coarse_resolution: int = 64
-    hypotheses: int = 4
-    hypothesis_steps: int = 25
+    """Crop size of the heading, candidate and coarse stages."""
+    frame_fov_deg: float | None = 25.0
+    """Horizontal field of view of the original frames (the camera that filmed the clip). A crop
+    of side s of a frame W pixels wide then spans 2 atan(tan(fov / 2) s / W); the clip's crops are
+    rendered with their median span. None: the public code's convention, every crop seen with
+    the SPEC's 25 degrees whatever its size (wrong perspective for small crops)."""
+    fit_faces: int | None = 5000
+    """Decimate a larger instance mesh to about this many faces for fitting (the input mesh is
+    still the one posed and written); None fits the cleaned mesh as it is."""
+    hypotheses: int = 8
+    """Initial yaws tried, evenly spaced over 360 degrees."""
+    hypothesis_steps: int = 20
+    """Root-only steps per heading."""
+    candidates: int = 2
+    """Best headings kept; each is tried with its depth-flipped twin (0: keep the best heading only)."""
+    candidate_steps: int = 40
+    """Articulated steps per candidate."""
     coarse_steps: int = 80
-    fine_steps: int = 60
+    """Adam steps of the coarse stage."""
+    pose_library: bool = True
+    """Start each candidate's frames from the gait library's pose (walk, trot, gallop at 12
+    phases, both leads) that matches the frame best, when one beats the rest pose."""
+    leg_swaps: bool = True
+    """Halfway through and at the end of the coarse stage, try exchanging the left and right
+    legs (front pair, back pair) per frame and keep what lowers the loss (see `mirrored_legs`)."""
+    fine_steps: int = 120
+    """Adam steps of the fine stage."""
     lr: float = 0.03
+    """Adam learning rate (radians / mesh units / raw values)."""
+    articulation_lr_scale: float = 10.0
+    """Learning-rate factor of the bone rotations' raw values: the constraint map scales them by
+    0.1 before its tanh (it was made for network outputs), so at the base rate a leg could swing
+    by under 0.2 degrees a step."""
     mask_weight: float = 10.0
+    """Mask L2 (SPEC section 5)."""
     dt_weight: float = 100.0
+    """Inverse distance transform, both sides (predicted outside, missed inside)."""
+    rgb_weight: float = 1.0
+    """RGB L1 on the intersection of the eroded masks (0: mask-only fit, no light or albedo)."""
     smooth_weight: float = 1.0
+    """Temporal smoothness of the root pose and of the articulation velocities."""
     articulation_weight: float = 0.1
+    """mean(xi^2) regulariser of the bone rotations."""
     rig_weight: float = 10.0
+    """Regulariser of the joint offsets."""
     refine_rig: bool = True
+    """Optimise joint offsets and skinning temperature."""
+    proportions: bool | None = None
+    """Optimise a scale per body axis of the instance; None: only for the built-in animal."""
     frames: int | None = None
+    """Fit the first N frames of the clip (None: all)."""
     seed: int = 0
+    """Seed of the renderer's samples."""
+    video_fps: float = 10.0
+    """Frame rate of overlays.mp4."""
+
+    def validate(self) -> None:
+        for name in ("resolution", "coarse_resolution", "hypotheses"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps"):
+            if int(getattr(self, name)) < 0:
+                raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise InputError(f"fit: lr must be positive, got {self.lr}")
 
 
-def _crop_camera(resolution: int):
-    from ponymitsuba.scenes.camera import Camera
-
-    return Camera(width=resolution, height=resolution)
+# --------------------------------------------------------------------------- targets
 
 
-def _targets(sequence, indices, resolution: int):
-    """Masks [T, R, R] and distance transforms [T, R, R] of the clip's crops at `resolution`."""
-    masks, dts, boxes, sizes = [], [], [], []
-    for i in indices:
-        frame = sequence.frame(i)
-        mask = torch.tensor(frame.mask, dtype=torch.float32)
-        dt = torch.tensor(frame.dt, dtype=torch.float32)
-        if mask.shape[0] != resolution:
-            mask = torch.nn.functional.interpolate(mask[None, None], size=(resolution, resolution), mode="area")[0, 0]
-            dt = torch.nn.functional.interpolate(dt[None, None], size=(resolution, resolution), mode="area")[0, 0]
-        masks.append(mask)
-        dts.append(dt)
-        boxes.append(np.asarray(frame.crop_box, dtype=np.float64))
-        sizes.append(frame.full_size)
-    return torch.stack(masks), torch.stack(dts), boxes, sizes
+@dataclass
+class _Targets:
+    masks: torch.Tensor  # [T, R, R]
+    dts: torch.Tensor  # [T, 2, R, R]: outside distance, inside distance (/ R)
+    images: torch.Tensor  # [T, R, R, 3] linear RGB
+    resolution: int
+
+
+def _targets(frames, resolution: int) -> _Targets:
+    def resize(x: torch.Tensor) -> torch.Tensor:  # [T, C, R0, R0] -> [T, C, R, R]
+        return x if x.shape[-1] == resolution else torch.nn.functional.interpolate(x, size=(resolution, resolution), mode="area")
+
+    masks = resize(torch.tensor(np.stack([f.mask for f in frames]))[:, None])[:, 0]
+    dts = resize(torch.tensor(np.stack([np.stack([f.dt, f.dt_inside]) for f in frames])))
+    images = resize(torch.tensor(np.stack([f.image for f in frames])).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+    return _Targets(masks.float(), dts.float(), images.contiguous().float(), resolution)
+
+
+# --------------------------------------------------------------------------- model
 
 
 class _ClipModel(torch.nn.Module):
-    def __init__(self, instance, frames: int, refine: bool):
+    """Every parameter of one clip's fit."""
+
+    def __init__(self, instance, frames: int, refine: bool, proportions: bool):
         from ponymitsuba.rig.refine import RigRefinement
 
         super().__init__()
         self.instance = instance
-        self.root_rotation = torch.nn.Parameter(torch.zeros(frames, 3))
+        self.root_rotation = torch.nn.Parameter(torch.zeros(frames, 3))  # axis-angle
         self.root_translation = torch.nn.Parameter(torch.zeros(frames, 3))
-        self.articulation = torch.nn.Parameter(torch.zeros(frames, instance.skeleton.num_bones, 3))
+        self.articulation = torch.nn.Parameter(torch.zeros(frames, instance.skeleton.num_bones, 3))  # raw, constraint map
         self.rig = RigRefinement(instance.skeleton, mode="public", learn_temperature=refine)
-        if not refine:
-            self.rig.joint_offsets.requires_grad_(False)
+        self.rig.joint_offsets.requires_grad_(refine)
+        self.log_scale = torch.nn.Parameter(torch.zeros(3), requires_grad=proportions)
+        self.light_direction = torch.nn.Parameter(torch.tensor([0.3, 0.8, 0.5]))  # towards the light, world
+        self.light_raw = torch.nn.Parameter(torch.tensor([0.0, 0.0]))  # ambient, diffuse before their range maps
+        self.albedo_raw = torch.nn.Parameter(torch.zeros(3))
 
     def rotations(self) -> torch.Tensor:
         from ponymitsuba.rig.rotations import constrain_articulation
 
         return constrain_articulation(self.articulation)
 
-    def vertices(self, rest: torch.Tensor) -> torch.Tensor:
-        return self.rig.pose(rest, self.rotations(), self.root_rotation, self.root_translation, root_format="axis_angle")
+    def lights(self):
+        from ponymitsuba.render import Lights
+
+        ambient = torch.sigmoid(self.light_raw[0])  # [0, 1], SPEC section 5
+        diffuse = 0.5 + 0.5 * torch.sigmoid(self.light_raw[1])  # [0.5, 1]
+        return Lights(direction=self.light_direction, ambient=ambient, diffuse=diffuse)
+
+    def albedo(self) -> torch.Tensor:
+        return torch.sigmoid(self.albedo_raw)
+
+    def vertices(self, rest: torch.Tensor, weights: torch.Tensor | None = None, rotations: torch.Tensor | None = None) -> torch.Tensor:
+        """Posed vertices [T, V, 3] of `rest` [V, 3] (weights [V, B] default: the rig's, of `rest`)."""
+        from ponymitsuba.rig.skinning import pose
+
+        scale = self.log_scale.exp()
+        if weights is None:
+            weights = self.rig.weights(rest)
+        rotations = self.rotations() if rotations is None else rotations
+        return pose(rest * scale, self.instance.skeleton, rotations, self.root_rotation, self.root_translation,
+                    weights=weights, joints=self.rig.joints() * scale, root_format="axis_angle")
 
 
-def _loss(model, rest, faces, camera_w2c, targets, cfg: FitConfig, resolution: int, articulate: bool):
+def _depth_flipped_root(root_rotation: torch.Tensor, world_to_camera: np.ndarray) -> torch.Tensor:
+    """Axis-angle root rotations [T, 3] mirrored through the camera's image plane (see the module docstring).
+
+    In camera space the pose R becomes F R M, with F = diag(1, 1, -1) (depth) and M = diag(-1, 1, 1)
+    (the animal's left-right axis x): two reflections, so a rotation again.
+    """
+    from scipy.spatial.transform import Rotation
+
+    camera = world_to_camera[:3, :3]
+    flip = camera.T @ np.diag([1.0, 1.0, -1.0]) @ camera
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    matrices = Rotation.from_rotvec(root_rotation.detach().double().numpy()).as_matrix()
+    flipped = np.einsum("ij,tjk,kl->til", flip, matrices, mirror)
+    return torch.tensor(Rotation.from_matrix(flipped).as_rotvec(), dtype=root_rotation.dtype)
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def _erode(mask: torch.Tensor) -> torch.Tensor:
+    """[T, R, R] binary -> eroded by one pixel (3 x 3)."""
+    return -torch.nn.functional.max_pool2d(-mask[:, None], 3, stride=1, padding=1)[:, 0]
+
+
+def _render(model, vertices, faces, w2c, fov: float, resolution: int, shade: bool, seed: int) -> torch.Tensor:
     from ponymitsuba.render import RenderSettings, render
 
-    masks, dts = targets
+    settings = RenderSettings(mode="shading" if shade else "mask", width=resolution, height=resolution, fov_deg=fov, seed=seed)
+    return render(vertices, faces, w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(), settings=settings)
+
+
+def _image_terms(image: torch.Tensor, targets: _Targets, cfg: FitConfig, shade: bool) -> tuple[torch.Tensor, dict]:
+    """Per-frame image loss [T] of renders [T, R, R, 4] (mask, two-sided DT, RGB), and its terms."""
+    predicted = image[..., 3]  # [T, R, R]
+    terms = {
+        "mask": ((predicted - targets.masks) ** 2).mean((1, 2)),
+        "dt": (predicted * targets.dts[:, 0] + (1.0 - predicted) * targets.dts[:, 1]).mean((1, 2)),
+    }
+    per_frame = cfg.mask_weight * terms["mask"] + cfg.dt_weight * terms["dt"]
+    if shade:
+        overlap = _erode(targets.masks) * _erode((predicted.detach() > 0.5).float())  # colour only where both are solid
+        error = (image[..., :3] - targets.images).abs().sum(-1) * overlap / 3.0
+        terms["rgb"] = error.sum((1, 2)) / overlap.sum((1, 2)).clamp_min(1.0)
+        per_frame = per_frame + cfg.rgb_weight * terms["rgb"]
+    return per_frame, terms
+
+
+def _loss(model, rest, faces, w2c, fov: float, targets: _Targets, cfg: FitConfig, articulate: bool, shade: bool, seed: int):
     vertices = model.vertices(rest)
     frames = vertices.shape[0]
-    image = render(vertices, faces, camera_w2c.expand(frames, 4, 4), settings=RenderSettings(mode="mask", width=resolution, height=resolution))
-    predicted = image[..., 3]
-    loss_mask = ((predicted - masks) ** 2).mean()
-    loss_dt = ((1.0 - predicted) * dts).mean()  # SPEC: (1 - M_pred) * DT(target), DT / image size
-    loss = cfg.mask_weight * loss_mask + cfg.dt_weight * loss_dt
+    image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed)
+    per_frame, terms = _image_terms(image, targets, cfg, shade)
+    loss = per_frame.mean()
     if frames > 1:
         loss = loss + cfg.smooth_weight * ((model.root_rotation[1:] - model.root_rotation[:-1]) ** 2).mean()
         loss = loss + cfg.smooth_weight * ((model.root_translation[1:] - model.root_translation[:-1]) ** 2).mean()
@@ -138,98 +253,330 @@ def _loss(model, rest, faces, camera_w2c, targets, cfg: FitConfig, resolution: i
             loss = loss + cfg.smooth_weight * ((velocity[1:] - velocity[:-1]) ** 2).mean()
         loss = loss + cfg.articulation_weight * (rotations ** 2).mean() + cfg.rig_weight * model.rig.regulariser()
     if not torch.isfinite(loss):
-        raise FloatingPointError("the fitting loss became NaN or Inf")
-    return loss, predicted.detach()
+        raise FloatingPointError(f"the fitting loss became NaN or Inf ({ {k: v.tolist() for k, v in terms.items()} })")
+    return loss, image.detach()
 
 
-def _optimise(model, params, steps, rest, faces, w2c, targets, cfg, resolution, articulate, progress):
-    optimiser = torch.optim.Adam(params, lr=cfg.lr)
-    loss = None
-    for _ in range(steps):
-        optimiser.zero_grad()
-        loss, _ = _loss(model, rest, faces, w2c, targets, cfg, resolution, articulate)
-        loss.backward()
-        optimiser.step()
-        if progress:
-            progress(1)
-    return float(loss.detach()) if loss is not None else math.inf
+# Left/right leg pairs (public bone order: legs FL, BL, BR, FR, three bones each, from bone 8).
+_LEG_PAIRS = {"front": (8, 17), "back": (11, 14)}
+
+
+def mirrored_legs(raw: torch.Tensor, pairs: tuple[str, ...]) -> torch.Tensor:
+    """Raw articulation [..., 20, 3] with the left and right legs of `pairs` exchanged and mirrored.
+
+    Mirroring a bone through the animal's left-right plane (x -> -x) maps its local rotation R
+    to D R D, D = diag(-1, 1, 1), for the public code's bone frames (right = world x made
+    orthogonal, forward along the bone): flexion (x) is kept, side (y) and twist (z) change sign.
+    The constraint map is odd, so the raw values mirror the same way.
+    """
+    out = raw.clone()
+    sign = torch.tensor([1.0, -1.0, -1.0], dtype=raw.dtype)
+    for name in pairs:
+        a, b = _LEG_PAIRS[name]
+        out[..., a : a + 3, :] = raw[..., b : b + 3, :] * sign
+        out[..., b : b + 3, :] = raw[..., a : a + 3, :] * sign
+    return out
+
+
+_LEG_SWAPS: tuple[tuple[str, ...], ...] = ((), ("front",), ("back",), ("front", "back"))
+
+
+@torch.no_grad()
+def _swap_legs_where_better(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int) -> list[int]:
+    """Per frame, try the four left/right exchanges of the front and back legs; keep the best.
+
+    A leg pair exchanged this way casts nearly the same silhouette, so gradient descent never
+    crosses from one to the other; the RGB term and perspective tell them apart. Returns the
+    chosen exchange per frame (an index into `_LEG_SWAPS`)."""
+    from ponymitsuba.rig.rotations import constrain_articulation
+
+    raw = model.articulation.detach()
+    variants = torch.stack([mirrored_legs(raw, swap) for swap in _LEG_SWAPS])  # [S, T, 20, 3]
+    frames = raw.shape[0]
+    rotations = constrain_articulation(variants).reshape(len(_LEG_SWAPS) * frames, *raw.shape[1:])
+    weights = model.rig.weights(rest)
+    vertices = torch.cat([model.vertices(rest, weights=weights, rotations=rotations[k * frames : (k + 1) * frames]) for k in range(len(_LEG_SWAPS))])
+    image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed)
+    stacked = _Targets(*(x.repeat((len(_LEG_SWAPS),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
+    per_frame, _ = _image_terms(image, stacked, cfg, shade)
+    choice = per_frame.reshape(len(_LEG_SWAPS), frames).argmin(0)  # [T]
+    model.articulation.copy_(variants[choice, torch.arange(frames)])
+    return choice.tolist()
+
+
+class _Optimiser:
+    """Adam steps of one stage; counts steps so that every render gets its own seed."""
+
+    def __init__(self, rest, faces, w2c, fov: float, cfg: FitConfig, bar):
+        self.rest, self.faces, self.w2c, self.fov, self.cfg, self.bar = rest, faces, w2c, fov, cfg, bar
+        self.calls = 0
+
+    def run(self, model, params, steps, targets, articulate, shade) -> float:
+        optimiser = torch.optim.Adam(params, lr=self.cfg.lr)
+        losses = []
+        for _ in range(steps):
+            optimiser.zero_grad()
+            self.calls += 1
+            loss, _ = _loss(model, self.rest, self.faces, self.w2c, self.fov, targets, self.cfg, articulate, shade, self.cfg.seed * 100003 + self.calls)
+            loss.backward()
+            optimiser.step()
+            losses.append(float(loss.detach()))
+            self.bar.update(1)
+        # The last few steps' mean: one step's loss is noisy (sampled silhouettes).
+        return float(np.mean(losses[-5:])) if losses else math.inf
+
+
+def _stage_params(model, articulate: bool, shade: bool, cfg: FitConfig) -> list[dict]:
+    """Adam parameter groups of a stage."""
+    groups = [{"params": [model.root_rotation, model.root_translation]}]
+    if articulate:
+        groups.append({"params": [model.articulation], "lr": cfg.lr * cfg.articulation_lr_scale})
+        groups.append({"params": [p for p in (model.log_scale, *model.rig.parameters()) if p.requires_grad]})
+    if shade:
+        groups.append({"params": [model.light_direction, model.light_raw, model.albedo_raw]})
+    return [g for g in groups if g["params"]]
+
+
+def _initial_albedo(targets: _Targets) -> torch.Tensor:
+    """Raw albedo whose sigmoid is the mean target colour inside the mask, brightened for the shading."""
+    inside = targets.masks > 0.5
+    colour = targets.images[inside].mean(0) / 0.8 if inside.any() else torch.full((3,), 0.5)
+    colour = colour.clamp(0.02, 0.98)
+    return torch.log(colour / (1.0 - colour))
+
+
+def pose_library(skeleton, phases: int = 12) -> torch.Tensor:
+    """Raw articulations [P, 20, 3] of the gait library's walk, trot and gallop (both leads) at
+    `phases` evenly spaced phases of their cycles, posed for `skeleton`'s proportions."""
+    from ponymitsuba.data.gaits import GaitParams, generate_motion
+    from ponymitsuba.rig.rotations import unconstrain_articulation
+
+    poses = []
+    for gait in ("walk", "trot", "gallop"):
+        for lead in ("right", "left"):
+            for k in range(phases):
+                poses.append(generate_motion(GaitParams(gait=gait, phase=k / phases, lead=lead), 1, skeleton).rotations[0])
+    return unconstrain_articulation(torch.stack(poses).float())
+
+
+@torch.no_grad()
+def _adopt_library_poses(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int, chunk: int = 8) -> list[int]:
+    """Per frame, replace the articulation by the library pose (or keep the current one, index -1)
+    whose render matches the frame best: legs far from their pose sit in a different basin."""
+    from ponymitsuba.rig.rotations import constrain_articulation
+
+    frames = model.articulation.shape[0]
+    library = pose_library(model.instance.skeleton)  # [P, 20, 3]
+    current = model.articulation.detach()
+    weights = model.rig.weights(rest)
+    best_loss = torch.full((frames,), math.inf)
+    best = torch.full((frames,), -1, dtype=torch.long)
+    for start in range(-1, len(library), chunk):  # -1: the current articulation
+        group = range(start, min(start + chunk, len(library))) if start >= 0 else [-1]
+        raw = torch.stack([current if p < 0 else library[p].expand_as(current) for p in group])  # [G, T, 20, 3]
+        vertices = torch.cat([model.vertices(rest, weights=weights, rotations=constrain_articulation(r)) for r in raw])
+        image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed)
+        stacked = _Targets(*(x.repeat((len(group),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
+        per_frame = _image_terms(image, stacked, cfg, shade)[0].reshape(len(group), frames)
+        value, index = per_frame.min(0)
+        better = value < best_loss
+        best_loss = torch.where(better, value, best_loss)
+        best = torch.where(better, torch.tensor(list(group))[index], best)
+    for t in range(frames):
+        if best[t] >= 0:
+            model.articulation[t] = library[best[t]]
+    return best.tolist()
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def crop_fov(frame_fov_deg: float | None, frames) -> float:
+    """The horizontal field of view of the clip's crops (degrees), see `FitConfig.frame_fov_deg`."""
+    from ponymitsuba.scenes.camera import DEFAULT_FOV_DEG
+
+    if frame_fov_deg is None:
+        return DEFAULT_FOV_DEG
+    if not 0.0 < frame_fov_deg < 180.0:
+        raise InputError(f"fit: frame_fov_deg must be in (0, 180), got {frame_fov_deg}")
+    ratio = float(np.median([f.crop_box[2] / f.full_size[0] for f in frames]))
+    return math.degrees(2.0 * math.atan(math.tan(math.radians(frame_fov_deg) / 2.0) * ratio))
+
+
+def _prepare(mesh: str, cfg: FitConfig):
+    from ponymitsuba.instance import BUILTIN, prepare_instance
+    from ponymitsuba.mesh.clean import CleanOptions
+
+    builtin = str(mesh).split(":")[0] == BUILTIN
+    options = None
+    if not builtin and cfg.fit_faces:
+        from ponymitsuba.instance import _load_source
+
+        if _load_source(mesh).num_faces > cfg.fit_faces:
+            options = CleanOptions(target_faces=int(cfg.fit_faces))
+    instance = prepare_instance(mesh, options, skinning="public")
+    proportions = builtin if cfg.proportions is None else bool(cfg.proportions)
+    return instance, proportions
 
 
 def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None = None, show_progress: bool = True) -> dict:
     """Fit the clip in `data` with the instance `mesh` (a path or 'builtin[:SEED]'); returns the metrics."""
     from ponymitsuba.data.clips import ClipDataConfig, load_sequence
     from ponymitsuba.dataset.jobs import progress_bar
-    from ponymitsuba.instance import prepare_instance
+    from ponymitsuba.scenes.camera import Camera
 
     cfg = cfg or FitConfig()
+    cfg.validate()
     torch.manual_seed(cfg.seed)
     out = Path(out)
     sequence = load_sequence(data, ClipDataConfig(resolution=cfg.resolution))
     indices = list(range(len(sequence)))[: cfg.frames]
     if not indices:
         raise InputError("no frames to fit", data)
-    instance = prepare_instance(mesh, skinning="public")
+    frames = [sequence.frame(i) for i in indices]
+    instance, proportions = _prepare(mesh, cfg)
     rest = instance.rest_vertices
     faces = torch.as_tensor(instance.mesh.faces)
-    w2c = torch.tensor(_crop_camera(cfg.resolution).world_to_camera, dtype=torch.float32)
-    fine = _targets(sequence, indices, cfg.resolution)
-    coarse = _targets(sequence, indices, cfg.coarse_resolution)
-    total = cfg.hypotheses * cfg.hypothesis_steps + cfg.coarse_steps + cfg.fine_steps
+    fov = crop_fov(cfg.frame_fov_deg, frames)
+    world_to_camera = Camera(width=cfg.resolution, height=cfg.resolution).world_to_camera  # the same at every size
+    w2c = torch.tensor(world_to_camera, dtype=torch.float32)
+    fine = _targets(frames, cfg.resolution)
+    coarse = _targets(frames, cfg.coarse_resolution)
+    shade = cfg.rgb_weight > 0
+    keep = max(1, min(cfg.candidates, cfg.hypotheses)) if cfg.candidates > 0 else 1
+    twins = 2 if cfg.candidates > 0 else 1
+    total = cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + cfg.coarse_steps + cfg.fine_steps
     started = time.perf_counter()
+
+    def new_model(root_rotation: torch.Tensor, root_translation: torch.Tensor) -> _ClipModel:
+        model = _ClipModel(instance, len(indices), cfg.refine_rig, proportions)
+        with torch.no_grad():
+            model.root_rotation.copy_(root_rotation)
+            model.root_translation.copy_(root_translation)
+            model.albedo_raw.copy_(_initial_albedo(fine))
+        return model
+
+    log = {"headings": [], "candidates": [], "library_poses": [], "leg_swaps": []}
     with progress_bar(total, "fit", disable=not show_progress) as bar:
-        best = None
+        steps = _Optimiser(rest, faces, w2c, fov, cfg, bar)
+        headings = []
         for h in range(cfg.hypotheses):
-            model = _ClipModel(instance, len(indices), cfg.refine_rig)
-            with torch.no_grad():
-                model.root_rotation[:, 1] = 2.0 * math.pi * h / cfg.hypotheses
-            loss = _optimise(model, [model.root_rotation, model.root_translation], cfg.hypothesis_steps, rest, faces, w2c, coarse[:2], cfg, cfg.coarse_resolution, False, bar.update)
-            if best is None or loss < best[0]:
-                best = (loss, model)
-        model = best[1]
-        params = [p for p in model.parameters() if p.requires_grad]
-        _optimise(model, params, cfg.coarse_steps, rest, faces, w2c, coarse[:2], cfg, cfg.coarse_resolution, True, bar.update)
-        _optimise(model, params, cfg.fine_steps, rest, faces, w2c, fine[:2], cfg, cfg.resolution, True, bar.update)
+            yaw = torch.zeros(len(indices), 3)
+            yaw[:, 1] = 2.0 * math.pi * h / cfg.hypotheses
+            model = new_model(yaw, torch.zeros(len(indices), 3))
+            loss = steps.run(model, _stage_params(model, False, False, cfg), cfg.hypothesis_steps, coarse, False, False)
+            headings.append((loss, h, model))
+            log["headings"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "loss": loss})
+        headings.sort(key=lambda item: item[0])
+        model = headings[0][2]
+        if cfg.candidates > 0:
+            best = None
+            for _, h, heading in headings[:keep]:
+                for flipped in (False, True):
+                    root = _depth_flipped_root(heading.root_rotation, world_to_camera) if flipped else heading.root_rotation.detach()
+                    candidate = new_model(root, heading.root_translation.detach())
+                    if cfg.pose_library:
+                        log["library_poses"].append(_adopt_library_poses(candidate, rest, faces, w2c, fov, coarse, cfg, shade, cfg.seed * 100003 + 5))
+                    loss = steps.run(candidate, _stage_params(candidate, True, shade, cfg), cfg.candidate_steps, coarse, True, shade)
+                    log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "loss": loss})
+                    if best is None or loss < best[0]:
+                        best = (loss, candidate)
+            model = best[1]
+        params = _stage_params(model, True, shade, cfg)
+        half = cfg.coarse_steps // 2
+        for stage_steps in (half, cfg.coarse_steps - half):
+            steps.run(model, params, stage_steps, coarse, True, shade)
+            if cfg.leg_swaps:
+                log["leg_swaps"].append(_swap_legs_where_better(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
+        steps.run(model, params, cfg.fine_steps, fine, True, shade)
     with torch.no_grad():
-        _, predicted = _loss(model, rest, faces, w2c, fine[:2], cfg, cfg.resolution, True)
-    return _write_outputs(out, cfg, sequence, indices, instance, model, w2c, fine, predicted, time.perf_counter() - started)
+        _, image = _loss(model, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003)
+    seconds = time.perf_counter() - started
+    return _write_outputs(out, data, cfg, fov, sequence, indices, frames, instance, model, fine, image, seconds, log)
 
 
-def _write_outputs(out: Path, cfg: FitConfig, sequence, indices, instance, model, w2c, fine, predicted, seconds: float) -> dict:
-    from ponymitsuba.io.images import linear_to_srgb8, write_png_u8
+# --------------------------------------------------------------------------- outputs
+
+
+def _full_frame_overlay(frame, rendered: np.ndarray, resolution: int) -> np.ndarray:
+    """The frame (full size, linear) with the crop-space render [R, R, 4] composited where it lies,
+    and the target mask's outline; sRGB uint8 [H, W, 3]."""
+    from PIL import Image
+    from scipy import ndimage
+
+    from ponymitsuba.io.images import linear_to_srgb8, srgb8_to_linear
+
+    full = np.asarray(Image.open(frame.path).convert("RGB"))
+    x0, y0, side = (float(v) for v in frame.crop_box)
+    width, height = full.shape[1], full.shape[0]
+    # Resample the crop render into the frame: full-frame pixel (x, y) sees crop point ((x - x0) R / side, ...).
+    ys, xs = np.mgrid[0:height, 0:width]
+    u = (xs + 0.5 - x0) * resolution / side - 0.5
+    v = (ys + 0.5 - y0) * resolution / side - 0.5
+    channels = [ndimage.map_coordinates(rendered[..., c], [v, u], order=1, mode="constant", cval=0.0) for c in range(4)]
+    colour, alpha = np.stack(channels[:3], -1), np.clip(channels[3], 0.0, 1.0)[..., None]
+    linear = srgb8_to_linear(full) * (1.0 - 0.85 * alpha) + 0.85 * colour  # premultiplied render
+    out = linear_to_srgb8(np.clip(linear, 0.0, 1.0))
+    if frame.mask_path is not None:
+        mask = np.asarray(Image.open(frame.mask_path).convert("L").resize((width, height), Image.Resampling.NEAREST)) >= 128
+        outline = mask & ~ndimage.binary_erosion(mask, iterations=2)
+        out[outline] = (40, 230, 40)
+    return out
+
+
+def _write_outputs(out: Path, data, cfg: FitConfig, fov: float, sequence, indices, frames, instance, model, fine: _Targets, image, seconds: float, log: dict) -> dict:
+    from ponymitsuba.io.images import write_png_u8
+    from ponymitsuba.io.video import write_mp4
     from ponymitsuba.mesh.io import save_mesh
     from ponymitsuba.mesh.types import TriMesh
     from ponymitsuba.metrics import mask_iou
-    from ponymitsuba.rig.skinning import pose
+    from ponymitsuba.scenes.camera import Camera
 
-    masks, _, boxes, sizes = fine
-    camera = _crop_camera(cfg.resolution)
+    camera = Camera(width=cfg.resolution, height=cfg.resolution, fov_deg=fov)
     K_crop = camera.intrinsics
     with torch.no_grad():
         rotations = model.rotations()
-        weights_clean = model.rig.weights(instance.rest_vertices)
-        weights_input = instance.clean.transfer_to_input(weights_clean)
+        weights_input = instance.clean.transfer_to_input(model.rig.weights(instance.rest_vertices))
         rest_input = torch.as_tensor(instance.similarity.apply(instance.input_mesh.vertices), dtype=torch.float32)
-        posed_input = pose(rest_input, instance.skeleton, rotations, model.root_rotation, model.root_translation, weights=weights_input, joints=model.rig.joints(), root_format="axis_angle")
-    frames = []
+        posed_input = model.vertices(rest_input, weights=weights_input, rotations=rotations)
+    records, pictures = [], []
     for t, index in enumerate(indices):
-        x0, y0, side = boxes[t]
+        number = int(sequence.indices[index])
+        x0, y0, side = frames[t].crop_box
         scale = side / cfg.resolution
         crop_to_full = np.array([[scale, 0.0, x0], [0.0, scale, y0], [0.0, 0.0, 1.0]])
         projection = crop_to_full @ K_crop @ camera.world_to_camera[:3, :]
-        frames.append({
-            "frame": int(sequence.indices[index]),
+        records.append({
+            "frame": number,
             "root_pose": {"axis_angle": model.root_rotation[t].tolist(), "translation": model.root_translation[t].tolist()},
             "bone_rotations_euler_xyz": rotations[t].tolist(),
             "projection": projection.tolist(),
             "crop_box": [float(x0), float(y0), float(side)],
-            "full_size": [int(s) for s in sizes[t]],
+            "full_size": [int(s) for s in frames[t].full_size],
         })
-        save_mesh(out / "meshes" / f"{int(sequence.indices[index]):07d}.ply", TriMesh(posed_input[t].double().numpy(), instance.input_mesh.faces))
-        image = sequence.frame(index).image
-        overlay = image * 0.6 + 0.4 * np.stack([predicted[t].numpy(), masks[t].numpy(), np.zeros_like(masks[t].numpy())], -1)
-        write_png_u8(out / "overlays" / f"{int(sequence.indices[index]):07d}.png", linear_to_srgb8(overlay))
-    write_text_atomic(out / "poses.json", json.dumps({"config": asdict(cfg), "mesh": instance.input_mesh.name, "frames": frames}, indent=1))
-    ious = [mask_iou(predicted[t].numpy(), masks[t].numpy()) for t in range(len(indices))]
-    metrics = {"mask_iou": float(np.mean(ious)), "mask_iou_per_frame": ious, "seconds": seconds, "frames": len(indices)}
+        save_mesh(out / "meshes" / f"{number:07d}.ply", TriMesh(posed_input[t].double().numpy(), instance.input_mesh.faces))
+        picture = _full_frame_overlay(frames[t], image[t].numpy(), cfg.resolution)
+        write_png_u8(out / "overlays" / f"{number:07d}.png", picture)
+        pictures.append(picture)
+    with torch.no_grad():
+        lights = model.lights()
+    clip = {
+        "crop_fov_deg": fov,
+        "light": {"direction": (lights.direction / lights.direction.norm()).tolist(), "ambient": float(lights.ambient), "diffuse": float(lights.diffuse)},
+        "albedo": model.albedo().tolist(),
+        "scale": model.log_scale.exp().tolist(),
+        "skinning_temperature": float(model.rig.temperature()),
+    }
+    write_text_atomic(out / "poses.json", json.dumps({"config": asdict(cfg), "mesh": instance.input_mesh.name, "clip": clip, "frames": records}, indent=1))
+    write_mp4(out / "overlays.mp4", pictures, fps=cfg.video_fps)
+    ious = [mask_iou(image[t, ..., 3].numpy(), fine.masks[t].numpy()) for t in range(len(indices))]
+    metrics = {"mask_iou": float(np.mean(ious)), "mask_iou_per_frame": ious, "seconds": seconds, "frames": len(indices), "search": log}
+    if (Path(data) / "ground_truth.json").exists():
+        from ponymitsuba.fit_score import score_fit
+
+        try:
+            metrics["from_files"] = score_fit(out, data)
+        except InputError as err:  # e.g. ground truth of another mesh: its landmarks index other vertices
+            metrics["from_files"] = {"not_scored": str(err)}
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=1))
     return metrics
