@@ -74,8 +74,8 @@ class FitConfig:
     coarse_steps: int = 80
     """Adam steps of the coarse stage."""
     pose_library: bool = True
-    """Start each candidate's frames from the gait library's pose (walk, trot, gallop at 12
-    phases, both leads) that matches the frame best, when one beats the rest pose."""
+    """Start each candidate from the gait library's motion (walk, trot or gallop, either lead, a
+    phase and a phase rate) that matches the clip best, when it beats the rest pose."""
     leg_swaps: bool = True
     """Halfway through and at the end of the coarse stage, try exchanging the left and right
     legs (front pair, back pair) per frame and keep what lowers the loss (see `mirrored_legs`)."""
@@ -345,47 +345,60 @@ def _initial_albedo(targets: _Targets) -> torch.Tensor:
     return torch.log(colour / (1.0 - colour))
 
 
-def pose_library(skeleton, phases: int = 12) -> torch.Tensor:
-    """Raw articulations [P, 20, 3] of the gait library's walk, trot and gallop (both leads) at
-    `phases` evenly spaced phases of their cycles, posed for `skeleton`'s proportions."""
+LIBRARY_GAITS = ("walk", "trot", "gallop")
+LIBRARY_LEADS = ("right", "left")
+
+
+def pose_library(skeleton, phases: int = 24) -> torch.Tensor:
+    """Raw articulations [G, L, phases, 20, 3] of the gait library (G = walk, trot, gallop; L = both
+    leads) at `phases` evenly spaced phases of their cycles, posed for `skeleton`'s proportions."""
     from ponymitsuba.data.gaits import GaitParams, generate_motion
     from ponymitsuba.rig.rotations import unconstrain_articulation
 
-    poses = []
-    for gait in ("walk", "trot", "gallop"):
-        for lead in ("right", "left"):
-            for k in range(phases):
-                poses.append(generate_motion(GaitParams(gait=gait, phase=k / phases, lead=lead), 1, skeleton).rotations[0])
-    return unconstrain_articulation(torch.stack(poses).float())
+    poses = [[[generate_motion(GaitParams(gait=gait, phase=k / phases, lead=lead), 1, skeleton).rotations[0] for k in range(phases)]
+              for lead in LIBRARY_LEADS] for gait in LIBRARY_GAITS]
+    return unconstrain_articulation(torch.stack([torch.stack([torch.stack(p) for p in lead]) for lead in poses]).float())
 
 
 @torch.no_grad()
-def _adopt_library_poses(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int, chunk: int = 8) -> list[int]:
-    """Per frame, replace the articulation by the library pose (or keep the current one, index -1)
-    whose render matches the frame best: legs far from their pose sit in a different basin."""
+def _adopt_library_poses(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int, chunk: int = 12) -> dict:
+    """Start the clip from the gait library's motion that matches it best, if it beats the current
+    articulation: a gait, a lead, a phase at frame 0 and a phase step per frame (the cycle run
+    forwards or backwards at up to 3/24 of a cycle per frame), so the legs start in a temporally
+    coherent pose near the right basin (legs far from their pose sit in another one)."""
     from ponymitsuba.rig.rotations import constrain_articulation
 
     frames = model.articulation.shape[0]
-    library = pose_library(model.instance.skeleton)  # [P, 20, 3]
+    library = pose_library(model.instance.skeleton)  # [G, L, P, 20, 3]
+    flat = library.reshape(-1, *library.shape[-2:])
     current = model.articulation.detach()
     weights = model.rig.weights(rest)
-    best_loss = torch.full((frames,), math.inf)
-    best = torch.full((frames,), -1, dtype=torch.long)
-    for start in range(-1, len(library), chunk):  # -1: the current articulation
-        group = range(start, min(start + chunk, len(library))) if start >= 0 else [-1]
-        raw = torch.stack([current if p < 0 else library[p].expand_as(current) for p in group])  # [G, T, 20, 3]
+    costs = []  # per pose: [T] image loss of every frame in that pose
+    candidates = [current] + [pose.expand_as(current) for pose in flat]
+    for start in range(0, len(candidates), chunk):
+        raw = torch.stack(candidates[start : start + chunk])  # [C, T, 20, 3]
         vertices = torch.cat([model.vertices(rest, weights=weights, rotations=constrain_articulation(r)) for r in raw])
         image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed)
-        stacked = _Targets(*(x.repeat((len(group),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
-        per_frame = _image_terms(image, stacked, cfg, shade)[0].reshape(len(group), frames)
-        value, index = per_frame.min(0)
-        better = value < best_loss
-        best_loss = torch.where(better, value, best_loss)
-        best = torch.where(better, torch.tensor(list(group))[index], best)
-    for t in range(frames):
-        if best[t] >= 0:
-            model.articulation[t] = library[best[t]]
-    return best.tolist()
+        stacked = _Targets(*(x.repeat((len(raw),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
+        costs.append(_image_terms(image, stacked, cfg, shade)[0].reshape(len(raw), frames))
+    costs = torch.cat(costs)
+    keep_cost, pose_costs = float(costs[0].sum()), costs[1:].reshape(*library.shape[:3], frames)  # [G, L, P, T]
+    phases = library.shape[2]
+    t = torch.arange(frames)
+    best = (keep_cost, None)
+    for step in range(-3, 4):
+        for phase0 in range(phases):
+            index = (phase0 + step * t) % phases  # [T]
+            total = pose_costs[:, :, index, t].sum(-1)  # [G, L]
+            value, flat_index = total.flatten().min(0)
+            if float(value) < best[0]:
+                best = (float(value), (int(flat_index) // total.shape[1], int(flat_index) % total.shape[1], phase0, step))
+    if best[1] is None:
+        return {"adopted": False}
+    g, lead, phase0, step = best[1]
+    model.articulation.copy_(library[g, lead, (phase0 + step * t) % phases])
+    return {"adopted": True, "gait": LIBRARY_GAITS[g], "lead": LIBRARY_LEADS[lead], "phase0": phase0 / phases, "phase_step": step / phases,
+            "loss": best[0] / frames, "rest_loss": keep_cost / frames}
 
 
 # --------------------------------------------------------------------------- driver
@@ -559,13 +572,13 @@ def _write_outputs(out: Path, data, cfg: FitConfig, fov: float, sequence, indice
         write_png_u8(out / "overlays" / f"{number:07d}.png", picture)
         pictures.append(picture)
     with torch.no_grad():
-        lights = model.lights()
+        lights, temperature, albedo, scale = model.lights(), float(model.rig.temperature()), model.albedo().tolist(), model.log_scale.exp().tolist()
     clip = {
         "crop_fov_deg": fov,
         "light": {"direction": (lights.direction / lights.direction.norm()).tolist(), "ambient": float(lights.ambient), "diffuse": float(lights.diffuse)},
-        "albedo": model.albedo().tolist(),
-        "scale": model.log_scale.exp().tolist(),
-        "skinning_temperature": float(model.rig.temperature()),
+        "albedo": albedo,
+        "scale": scale,
+        "skinning_temperature": temperature,
     }
     write_text_atomic(out / "poses.json", json.dumps({"config": asdict(cfg), "mesh": instance.input_mesh.name, "clip": clip, "frames": records}, indent=1))
     write_mp4(out / "overlays.mp4", pictures, fps=cfg.video_fps)
