@@ -1,0 +1,190 @@
+"""Loss terms of SPEC section 5: small pure functions on torch tensors.
+
+Every reconstruction term returns one value per frame (shape [F]), so that a
+caller can weigh frames (viewpoint hypotheses, SPEC section 6) before taking
+the mean; regularisers return a scalar. Weights are not applied here: the
+training stage multiplies each term by its configured weight (defaults in
+`DEFAULT_WEIGHTS`, the public code's values).
+
+Masks are [F, H, W] floats in [0, 1] (predicted: Mitsuba's soft alpha);
+images [F, 3, H, W]. Two distance transforms of the target mask appear, both
+in units of the image size (divided by the resolution R):
+
+* `interior_distance_transform(mask)`: for each foreground pixel, the
+  distance to the nearest background pixel (0 on the background). This is
+  the DT of the public code's `mask_inv_dt_loss = (1 - M_pred) * DT`: it
+  penalises missing coverage deep inside the target, weakly at its edges.
+* the exterior DT (`ClipDataset`'s `dts`): for each background pixel, the
+  distance to the nearest foreground pixel; the public code's
+  `mask_dt_loss = M_pred * DT_exterior` (weight 0 by default).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy import ndimage
+
+__all__ = [
+    "DEFAULT_WEIGHTS",
+    "articulation_regulariser",
+    "articulation_smoothness",
+    "deformation_regulariser",
+    "eroded_intersection",
+    "hypothesis_score_loss",
+    "interior_distance_transform",
+    "kl_divergence",
+    "mask_dt",
+    "mask_inverse_dt",
+    "mask_l2",
+    "rgb_l1",
+    "silhouette_chamfer",
+    "teacher_loss",
+]
+
+DEFAULT_WEIGHTS = {
+    "mask": 10.0,
+    "mask_inv_dt": 100.0,
+    "mask_dt": 0.0,
+    "rgb": 1.0,
+    "kl": 0.001,
+    "teacher": 5.0,
+    "articulation_smooth": 1.0,
+    "articulation_reg": 0.1,
+    "deformation_reg": 10.0,
+}
+"""SPEC section 5 (public code) weights; teacher is 5 in stage-1 runs, 100 in stage 2."""
+
+
+def _per_frame_mean(x: torch.Tensor) -> torch.Tensor:
+    return x.reshape(x.shape[0], -1).mean(1)
+
+
+def mask_l2(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """[F] mean over pixels of (M_pred - M_target)^2; pred, target [F, H, W]."""
+    return _per_frame_mean((pred - target) ** 2)
+
+
+def mask_inverse_dt(pred: torch.Tensor, interior_dt: torch.Tensor) -> torch.Tensor:
+    """[F] mean over pixels of (1 - M_pred) * DT_interior(target) (see the module docstring)."""
+    return _per_frame_mean((1.0 - pred) * interior_dt)
+
+
+def mask_dt(pred: torch.Tensor, exterior_dt: torch.Tensor) -> torch.Tensor:
+    """[F] mean over pixels of M_pred * DT_exterior(target): predicted coverage far from the target."""
+    return _per_frame_mean(pred * exterior_dt)
+
+
+def eroded_intersection(pred_mask: torch.Tensor, target_mask: torch.Tensor, erode: int = 1) -> torch.Tensor:
+    """[F, H, W] {0, 1}: pixels covered by both masks, eroded by `erode` pixels (no gradient).
+
+    As the public code: the prediction counts where its coverage is > 0, the
+    target where it is > 0.5; a pixel survives the erosion when its whole
+    (2 erode + 1)^2 neighbourhood is in the intersection, so colours at the
+    anti-aliased silhouette edge (part background) are left out.
+    """
+    both = ((pred_mask.detach() > 0.0) & (target_mask > 0.5)).float()
+    if erode > 0:
+        k = 2 * erode + 1
+        # min-pooling of {0,1} = -max_pool(-x); outside the image counts as background
+        both = -F.max_pool2d(-F.pad(both[:, None], (erode,) * 4, value=0.0), k, stride=1)[:, 0]
+    return both
+
+
+def rgb_l1(pred_rgb: torch.Tensor, target_rgb: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """[F] mean over pixels and channels of |I_pred - I_target| * weight.
+
+    pred_rgb, target_rgb [F, 3, H, W]; weight [F, H, W], usually
+    `eroded_intersection`. As in the public code the mean runs over every
+    pixel (not only the weighted ones), so a frame's term scales with the
+    animal's area in the crop.
+    """
+    return _per_frame_mean((pred_rgb - target_rgb).abs() * weight[:, None])
+
+
+def articulation_smoothness(angles: torch.Tensor) -> torch.Tensor:
+    """Scalar MSE of consecutive articulation velocities over a clip.
+
+    angles [N, K, ...] (N clips of K frames, e.g. [N, K, 20, 3] bone Euler
+    angles); velocity v_t = a_{t+1} - a_t; the loss is mean((v_{t+1} - v_t)^2),
+    i.e. it penalises acceleration, not steady motion. 0 for clips of fewer
+    than 3 frames.
+    """
+    if angles.shape[1] < 3:
+        return angles.sum() * 0.0
+    velocity = angles[:, 1:] - angles[:, :-1]
+    return ((velocity[:, 1:] - velocity[:, :-1]) ** 2).mean()
+
+
+def articulation_regulariser(angles: torch.Tensor) -> torch.Tensor:
+    """Scalar mean(xi^2) over every bone angle (radians)."""
+    return (angles ** 2).mean()
+
+
+def deformation_regulariser(offsets: torch.Tensor) -> torch.Tensor:
+    """Scalar mean(dV^2) over the per-vertex shape offsets [..., V, 3]."""
+    return (offsets ** 2).mean()
+
+
+def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """Scalar -0.5 * mean over samples of sum over the last dim of (1 + logvar - mu^2 - exp(logvar))."""
+    return (-0.5 * (1.0 + logvar - mu ** 2 - logvar.exp()).sum(-1)).mean()
+
+
+def teacher_loss(student: torch.Tensor, teacher: torch.Tensor) -> torch.Tensor:
+    """Scalar MSE between the student's rotations and the teacher's, with no gradient into the teacher."""
+    return ((student - teacher.detach()) ** 2).mean()
+
+
+def hypothesis_score_loss(predicted_loss: torch.Tensor, actual_loss: torch.Tensor) -> torch.Tensor:
+    """Scalar MSE between each viewpoint hypothesis' predicted loss and the loss it got (detached).
+
+    The public code's `logit_loss`: the viewpoint head scores a hypothesis by
+    the reconstruction loss it expects to get; the best hypothesis is the
+    one with the lowest prediction.
+    """
+    return ((predicted_loss - actual_loss.detach()) ** 2).mean()
+
+
+def silhouette_chamfer(points_uv: torch.Tensor, target_uv: torch.Tensor, exterior_dt: torch.Tensor, image_size: int) -> torch.Tensor:
+    """[F, H] a cheap, renderer-free silhouette distance between projected mesh points and a target mask.
+
+    Ours (beyond the public code): scores every viewpoint hypothesis without
+    rendering it. points_uv [F, H, P, 2]: projected (sub-sampled) mesh
+    vertices in pixels; target_uv [F, M, 2]: pixels sampled on the target
+    mask; exterior_dt [F, R, R]: the target's exterior DT (/ R). The value is
+
+        mean_p DT_exterior(point_p) + mean_m min_p |target_m - point_p| / R
+
+    (points outside the target, plus target left uncovered; both in units of
+    the image size; points outside the image take the DT at the border).
+    It is 0 when every point lies on the target and every target pixel has
+    a point on it.
+    """
+    frames, hypotheses, count = points_uv.shape[:3]
+    grid = (points_uv / image_size * 2.0 - 1.0).reshape(frames, hypotheses * count, 1, 2)
+    outside = F.grid_sample(exterior_dt[:, None], grid.to(exterior_dt.dtype), mode="bilinear", padding_mode="border", align_corners=False)
+    outside = outside.view(frames, hypotheses, count).mean(-1)  # [F, H]
+    distances = torch.cdist(target_uv[:, None].expand(-1, hypotheses, -1, -1).reshape(frames * hypotheses, -1, 2),
+                            points_uv.reshape(frames * hypotheses, count, 2))  # [F H, M, P]
+    uncovered = distances.min(-1).values.mean(-1).view(frames, hypotheses) / image_size
+    return outside + uncovered
+
+
+def interior_distance_transform(masks: torch.Tensor) -> torch.Tensor:
+    """Distance of each foreground pixel to the nearest background pixel, divided by the width.
+
+    masks [..., H, W] (foreground > 0.5) -> same shape, float32, 0 on the
+    background; a foreground pixel next to the background gets 1 / W. A mask
+    with no background at all gets the distance to the image border (the
+    image is treated as surrounded by background).
+    """
+    array = np.asarray(masks.detach().cpu(), dtype=np.float32) > 0.5
+    flat = array.reshape((-1,) + array.shape[-2:])
+    width = array.shape[-1]
+    out = np.empty(flat.shape, dtype=np.float32)
+    for i, mask in enumerate(flat):
+        padded = np.pad(mask, 1, constant_values=False)
+        out[i] = ndimage.distance_transform_edt(padded)[1:-1, 1:-1] / width
+    return torch.from_numpy(out.reshape(array.shape))
