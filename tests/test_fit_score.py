@@ -70,3 +70,19 @@ def test_a_shifted_projection_loses_iou_and_pck(gallop_clip, data_dir, tmp_path)
 def test_a_folder_without_poses_is_refused(gallop_clip, tmp_path):
     with pytest.raises(InputError, match="poses.json"):
         score_fit(tmp_path, gallop_clip)
+
+
+def test_overlay_of_a_crop_only_clip_is_the_crop(tmp_path):
+    """The public code's layout stores crops: the overlay then pictures the crop, not a full frame."""
+    from types import SimpleNamespace
+
+    from PIL import Image
+
+    from ponymitsuba.train.fit import _full_frame_overlay
+
+    Image.fromarray(np.zeros((40, 30, 3), np.uint8)).save(tmp_path / "crop.png")
+    rendered = np.zeros((16, 16, 4), np.float32)
+    rendered[4:8, 4:8] = 1.0  # a white, opaque square
+    frame = SimpleNamespace(path=tmp_path / "crop.png", full_size=(640, 480), image=np.zeros((16, 16, 3), np.float32), crop_box=np.array([0.0, 0.0, 40.0]), mask_path=None)
+    picture = _full_frame_overlay(frame, rendered, 16)
+    assert picture.shape == (16, 16, 3) and picture[5, 5].min() > 200 and picture[0, 0].max() == 0

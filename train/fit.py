@@ -513,13 +513,17 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
 
 def _full_frame_overlay(frame, rendered: np.ndarray, resolution: int) -> np.ndarray:
     """The frame (full size, linear) with the crop-space render [R, R, 4] composited where it lies,
-    and the target mask's outline; sRGB uint8 [H, W, 3]."""
+    and the target mask's outline; sRGB uint8 [H, W, 3] (the crop alone when only a crop is on disk)."""
     from PIL import Image
     from scipy import ndimage
 
     from ponymitsuba.io.images import linear_to_srgb8, srgb8_to_linear
 
     full = np.asarray(Image.open(frame.path).convert("RGB"))
+    if (full.shape[1], full.shape[0]) != tuple(frame.full_size):
+        # The rgb file is a crop of a frame we do not have (the public code's layout): picture the crop.
+        alpha = np.clip(rendered[..., 3:4], 0.0, 1.0)
+        return linear_to_srgb8(np.clip(frame.image * (1.0 - 0.85 * alpha) + 0.85 * rendered[..., :3], 0.0, 1.0))
     x0, y0, side = (float(v) for v in frame.crop_box)
     width, height = full.shape[1], full.shape[0]
     # Resample the crop render into the frame: full-frame pixel (x, y) sees crop point ((x - x0) R / side, ...).
