@@ -207,3 +207,23 @@ def test_quick_preset_trains_two_steps_through_the_cli(data_dir, tmp_path):
     assert checkpoint["step"] == 2
     assert json.loads((run / "config.json").read_text())["stage"] == "stage1"
     assert any((run / "tensorboard").iterdir())
+
+
+def test_stopped_and_resumed_stage1_run_repeats_the_loss_curve(data_dir, tmp_path):
+    """2 steps, stop, resume to 4: the same losses as 4 uninterrupted steps (render seeds, RNG and data order restored)."""
+    import json
+
+    from ponymitsuba.train.trainer import train
+
+    def run(folder, steps, resume=False):
+        cfg = small_config()
+        cfg.trainer.steps, cfg.trainer.batch_clips, cfg.trainer.checkpoint_every = steps, 1, 2
+        cfg.trainer.image_every, cfg.trainer.eval_every = 0, 0
+        train(cfg, data_dir, folder, resume=resume, show_progress=False)
+        return [json.loads(line)["loss"] for line in (folder / "losses.jsonl").read_text().splitlines()]
+
+    straight = run(tmp_path / "straight", 4)
+    run(tmp_path / "stopped", 2)
+    resumed = run(tmp_path / "stopped", 4, resume=True)
+    assert len(straight) == len(resumed) == 4
+    assert resumed == pytest.approx(straight, rel=1e-5, abs=1e-7)
