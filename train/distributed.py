@@ -65,6 +65,13 @@ class DistributedContext:
 
     def close(self) -> None:
         if self.owns_group and dist.is_initialized():
+            # Every rank reaches the end before any tears its gloo pairs down: a rank that destroyed the
+            # group while its peer was still in the last collective aborted it (SIGABRT, "terminate called
+            # without an active exception"), seen once under heavy load.
+            import gc
+
+            gc.collect()  # drop the DDP reducer (it holds the group) before the group goes
+            dist.barrier()
             dist.destroy_process_group()
             self.owns_group = False
 
