@@ -79,6 +79,10 @@ class FitConfig:
     leg_swaps: bool = True
     """Halfway through and at the end of the coarse stage, try exchanging the left and right
     legs (front pair, back pair) per frame and keep what lowers the loss (see `mirrored_legs`)."""
+    bone_search: bool = True
+    """Halfway through and at the end of the coarse stage, search the tail's and each leg's
+    flexion angles per frame on a grid (`BONE_SEARCH_GROUPS`) and keep what lowers the loss:
+    parts that cast no silhouette edge near their target get no gradient from the masks."""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     lr: float = 0.03
@@ -214,10 +218,10 @@ def _erode(mask: torch.Tensor) -> torch.Tensor:
     return -torch.nn.functional.max_pool2d(-mask[:, None], 3, stride=1, padding=1)[:, 0]
 
 
-def _render(model, vertices, faces, w2c, fov: float, resolution: int, shade: bool, seed: int) -> torch.Tensor:
+def _render(model, vertices, faces, w2c, fov: float, resolution: int, shade: bool, seed: int, spp: int = 4) -> torch.Tensor:
     from ponymitsuba.render import RenderSettings, render
 
-    settings = RenderSettings(mode="shading" if shade else "mask", width=resolution, height=resolution, fov_deg=fov, seed=seed)
+    settings = RenderSettings(mode="shading" if shade else "mask", width=resolution, height=resolution, fov_deg=fov, seed=seed, spp=spp)
     return render(vertices, faces, w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(), settings=settings)
 
 
@@ -302,6 +306,65 @@ def _swap_legs_where_better(model, rest, faces, w2c, fov, targets: _Targets, cfg
     choice = per_frame.reshape(len(_LEG_SWAPS), frames).argmin(0)  # [T]
     model.articulation.copy_(variants[choice, torch.arange(frames)])
     return choice.tolist()
+
+
+# Per-frame searches over the flexion angles (degrees) of bone groups that gradient descent
+# cannot move into place: a part of the silhouette hidden inside the rest of the animal (a
+# tail hanging in front of the hind legs) or a limb far from the part of the mask it should
+# cover casts no silhouette edge near its target, so the mask losses give it no gradient.
+# Each group is searched on a grid with every other bone held fixed; a group lists
+# (bone, axis, angles): axis 0 flexion, 1 side (see `constrain_articulation`).
+_TAIL_FLEX = (-50.0, -30.0, -10.0, 10.0, 30.0, 50.0)
+_TAIL_SIDE = (-40.0, -15.0, 15.0, 40.0)
+_HIP_GRID = (-50.0, -35.0, -20.0, -5.0, 10.0, 25.0, 40.0)
+_KNEE_GRID = (-50.0, -25.0, 0.0, 25.0, 50.0)
+BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = (
+    ("tail", ((5, 0, _TAIL_FLEX), (5, 1, (0.0,) + _TAIL_SIDE), (4, 0, _TAIL_FLEX))),
+    ("front_left", ((10, 0, _HIP_GRID), (9, 0, _KNEE_GRID))),
+    ("front_right", ((19, 0, _HIP_GRID), (18, 0, _KNEE_GRID))),
+    ("back_left", ((13, 0, _HIP_GRID), (12, 0, _KNEE_GRID))),
+    ("back_right", ((16, 0, _HIP_GRID), (15, 0, _KNEE_GRID))),
+)
+_SEARCH_SPP = 1  # ranking candidates needs no smooth image
+
+
+def _frame_costs(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int, candidates: torch.Tensor, chunk: int = 8, spp: int = 4) -> torch.Tensor:
+    """Image loss [C, T] of every frame of the clip posed with each raw articulation of `candidates` [C, T, 20, 3]."""
+    from ponymitsuba.rig.rotations import constrain_articulation
+
+    frames = candidates.shape[1]
+    weights = model.rig.weights(rest)
+    costs = []
+    for start in range(0, len(candidates), chunk):
+        raw = candidates[start : start + chunk]
+        vertices = torch.cat([model.vertices(rest, weights=weights, rotations=constrain_articulation(r)) for r in raw])
+        image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed, spp=spp)
+        stacked = _Targets(*(x.repeat((len(raw),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
+        costs.append(_image_terms(image, stacked, cfg, shade)[0].reshape(len(raw), frames))
+    return torch.cat(costs)
+
+
+@torch.no_grad()
+def _search_bones(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int) -> dict:
+    """Per frame and per group of `BONE_SEARCH_GROUPS` in turn, try every grid combination of the
+    group's angles and keep the best (the current pose competes too). Returns, per group,
+    how many frames changed."""
+    from ponymitsuba.rig.rotations import constrain_articulation, unconstrain_articulation
+
+    frames = model.articulation.shape[0]
+    changed = {}
+    for name, entries in BONE_SEARCH_GROUPS:
+        angles = constrain_articulation(model.articulation.detach())  # [T, 20, 3]
+        combos = torch.cartesian_prod(*[torch.tensor(grid) for _, _, grid in entries]).reshape(-1, len(entries))  # [C, G] degrees
+        variants = angles.expand(len(combos), *angles.shape).clone()  # [C, T, 20, 3]
+        for k, (bone, axis, _) in enumerate(entries):
+            variants[:, :, bone, axis] = torch.deg2rad(combos[:, k])[:, None]
+        candidates = torch.cat([model.articulation.detach()[None], unconstrain_articulation(variants)])
+        costs = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
+        choice = costs.argmin(0)
+        model.articulation.copy_(candidates[choice, torch.arange(frames)])
+        changed[name] = int((choice > 0).sum())
+    return changed
 
 
 class _Optimiser:
@@ -469,7 +532,7 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
             model.albedo_raw.copy_(_initial_albedo(fine))
         return model
 
-    log = {"headings": [], "candidates": [], "library_poses": [], "leg_swaps": []}
+    log = {"headings": [], "candidates": [], "library_poses": [], "bone_search": [], "leg_swaps": []}
     with progress_bar(total, "fit", disable=not show_progress) as bar:
         steps = _Optimiser(rest, faces, w2c, fov, cfg, bar)
         headings = []
@@ -499,6 +562,8 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
         half = cfg.coarse_steps // 2
         for stage_steps in (half, cfg.coarse_steps - half):
             steps.run(model, params, stage_steps, coarse, True, shade)
+            if cfg.bone_search:
+                log["bone_search"].append(_search_bones(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
             if cfg.leg_swaps:
                 log["leg_swaps"].append(_swap_legs_where_better(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
         steps.run(model, params, cfg.fine_steps, fine, True, shade)
