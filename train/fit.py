@@ -83,6 +83,9 @@ class FitConfig:
     """Halfway through and at the end of the coarse stage, search the tail's and each leg's
     flexion angles per frame on a grid (`BONE_SEARCH_GROUPS`) and keep what lowers the loss:
     parts that cast no silhouette edge near their target get no gradient from the masks."""
+    tail_root_search: bool = True
+    """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
+    the rig, see `_TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower the loss."""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     lr: float = 0.03
@@ -99,6 +102,10 @@ class FitConfig:
     """RGB L1 on the intersection of the eroded masks (0: mask-only fit, no light or albedo)."""
     smooth_weight: float = 1.0
     """Temporal smoothness of the root pose and of the articulation velocities."""
+    max_angle_deg: float = 90.0
+    """Range of every bone angle in the constraint map (`constrain_articulation`; the legs' side
+    and twist angles get 0.3 of it). The public code's 60 degrees suit network outputs; a
+    galloping horse's legs and tail swing further."""
     articulation_weight: float = 0.1
     """mean(xi^2) regulariser of the bone rotations."""
     rig_weight: float = 10.0
@@ -152,11 +159,12 @@ def _targets(frames, resolution: int) -> _Targets:
 class _ClipModel(torch.nn.Module):
     """Every parameter of one clip's fit."""
 
-    def __init__(self, instance, frames: int, refine: bool, proportions: bool):
+    def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0):
         from ponymitsuba.rig.refine import RigRefinement
 
         super().__init__()
         self.instance = instance
+        self.max_angle_deg = float(max_angle_deg)
         self.root_rotation = torch.nn.Parameter(torch.zeros(frames, 3))  # axis-angle
         self.root_translation = torch.nn.Parameter(torch.zeros(frames, 3))
         self.articulation = torch.nn.Parameter(torch.zeros(frames, instance.skeleton.num_bones, 3))  # raw, constraint map
@@ -167,10 +175,20 @@ class _ClipModel(torch.nn.Module):
         self.light_raw = torch.nn.Parameter(torch.tensor([0.0, 0.0]))  # ambient, diffuse before their range maps
         self.albedo_raw = torch.nn.Parameter(torch.zeros(3))
 
-    def rotations(self) -> torch.Tensor:
+    def to_angles(self, raw: torch.Tensor) -> torch.Tensor:
+        """Raw articulation [..., 20, 3] -> Euler angles through the constraint map (this fit's range)."""
         from ponymitsuba.rig.rotations import constrain_articulation
 
-        return constrain_articulation(self.articulation)
+        return constrain_articulation(raw, max_angle_deg=self.max_angle_deg)
+
+    def to_raw(self, angles: torch.Tensor) -> torch.Tensor:
+        """Inverse of `to_angles` (angles clipped just inside the range)."""
+        from ponymitsuba.rig.rotations import unconstrain_articulation
+
+        return unconstrain_articulation(angles, max_angle_deg=self.max_angle_deg)
+
+    def rotations(self) -> torch.Tensor:
+        return self.to_angles(self.articulation)
 
     def lights(self):
         from ponymitsuba.render import Lights
@@ -292,12 +310,10 @@ def _swap_legs_where_better(model, rest, faces, w2c, fov, targets: _Targets, cfg
     A leg pair exchanged this way casts nearly the same silhouette, so gradient descent never
     crosses from one to the other; the RGB term and perspective tell them apart. Returns the
     chosen exchange per frame (an index into `_LEG_SWAPS`)."""
-    from ponymitsuba.rig.rotations import constrain_articulation
-
     raw = model.articulation.detach()
     variants = torch.stack([mirrored_legs(raw, swap) for swap in _LEG_SWAPS])  # [S, T, 20, 3]
     frames = raw.shape[0]
-    rotations = constrain_articulation(variants).reshape(len(_LEG_SWAPS) * frames, *raw.shape[1:])
+    rotations = model.to_angles(variants).reshape(len(_LEG_SWAPS) * frames, *raw.shape[1:])
     weights = model.rig.weights(rest)
     vertices = torch.cat([model.vertices(rest, weights=weights, rotations=rotations[k * frames : (k + 1) * frames]) for k in range(len(_LEG_SWAPS))])
     image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed)
@@ -315,11 +331,12 @@ def _swap_legs_where_better(model, rest, faces, w2c, fov, targets: _Targets, cfg
 # Each group is searched on a grid with every other bone held fixed; a group lists
 # (bone, axis, angles): axis 0 flexion, 1 side (see `constrain_articulation`).
 _TAIL_FLEX = (-50.0, -30.0, -10.0, 10.0, 30.0, 50.0)
+_TAIL_TIP_FLEX = (-85.0, -60.0, -35.0, -10.0, 10.0, 35.0, 60.0, 85.0)  # clipped to the fit's range
 _TAIL_SIDE = (-40.0, -15.0, 15.0, 40.0)
 _HIP_GRID = (-50.0, -35.0, -20.0, -5.0, 10.0, 25.0, 40.0)
 _KNEE_GRID = (-50.0, -25.0, 0.0, 25.0, 50.0)
 BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = (
-    ("tail", ((5, 0, _TAIL_FLEX), (5, 1, (0.0,) + _TAIL_SIDE), (4, 0, _TAIL_FLEX))),
+    ("tail", ((5, 0, _TAIL_FLEX), (5, 1, (0.0,) + _TAIL_SIDE), (4, 0, _TAIL_TIP_FLEX))),
     ("front_left", ((10, 0, _HIP_GRID), (9, 0, _KNEE_GRID))),
     ("front_right", ((19, 0, _HIP_GRID), (18, 0, _KNEE_GRID))),
     ("back_left", ((13, 0, _HIP_GRID), (12, 0, _KNEE_GRID))),
@@ -330,14 +347,12 @@ _SEARCH_SPP = 1  # ranking candidates needs no smooth image
 
 def _frame_costs(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int, candidates: torch.Tensor, chunk: int = 8, spp: int = 4) -> torch.Tensor:
     """Image loss [C, T] of every frame of the clip posed with each raw articulation of `candidates` [C, T, 20, 3]."""
-    from ponymitsuba.rig.rotations import constrain_articulation
-
     frames = candidates.shape[1]
     weights = model.rig.weights(rest)
     costs = []
     for start in range(0, len(candidates), chunk):
         raw = candidates[start : start + chunk]
-        vertices = torch.cat([model.vertices(rest, weights=weights, rotations=constrain_articulation(r)) for r in raw])
+        vertices = torch.cat([model.vertices(rest, weights=weights, rotations=model.to_angles(r)) for r in raw])
         image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed, spp=spp)
         stacked = _Targets(*(x.repeat((len(raw),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
         costs.append(_image_terms(image, stacked, cfg, shade)[0].reshape(len(raw), frames))
@@ -349,22 +364,58 @@ def _search_bones(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfi
     """Per frame and per group of `BONE_SEARCH_GROUPS` in turn, try every grid combination of the
     group's angles and keep the best (the current pose competes too). Returns, per group,
     how many frames changed."""
-    from ponymitsuba.rig.rotations import constrain_articulation, unconstrain_articulation
-
     frames = model.articulation.shape[0]
     changed = {}
     for name, entries in BONE_SEARCH_GROUPS:
-        angles = constrain_articulation(model.articulation.detach())  # [T, 20, 3]
+        angles = model.to_angles(model.articulation.detach())  # [T, 20, 3]
         combos = torch.cartesian_prod(*[torch.tensor(grid) for _, _, grid in entries]).reshape(-1, len(entries))  # [C, G] degrees
         variants = angles.expand(len(combos), *angles.shape).clone()  # [C, T, 20, 3]
         for k, (bone, axis, _) in enumerate(entries):
             variants[:, :, bone, axis] = torch.deg2rad(combos[:, k])[:, None]
-        candidates = torch.cat([model.articulation.detach()[None], unconstrain_articulation(variants)])
+        candidates = torch.cat([model.articulation.detach()[None], model.to_raw(variants)])
         costs = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
         choice = costs.argmin(0)
         model.articulation.copy_(candidates[choice, torch.arange(frames)])
         changed[name] = int((choice > 0).sum())
     return changed
+
+
+# The heuristic skeleton runs the back half of its spine straight from the body's centre to
+# its rear-most point; for a hanging tail that is the tail's tip, so the last bone pivots
+# inside the thigh and cannot raise the tail. Candidate places of that pivot (rest units:
+# +y up, -z back), each tried with a grid of the last bone's angles.
+_TAIL_BONE = 4
+_TAIL_ROOT_OFFSETS = tuple((0.0, dy, dz) for dy in (0.15, 0.3, 0.45) for dz in (0.0, -0.1))
+
+
+@torch.no_grad()
+def _search_tail_root(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int) -> dict:
+    """Move the tail bone's rest pivot (a clip-wide change of the rig) to the candidate of
+    `_TAIL_ROOT_OFFSETS` whose best per-frame tail angles give the lowest clip loss, if that
+    beats the current rig. Returns the offset chosen (None: kept) and the losses."""
+    frames = model.articulation.shape[0]
+    joint = int(model.instance.skeleton.bones[_TAIL_BONE][0])
+    base = model.rig.base_joints.clone()
+    current = model.articulation.detach()
+    angles = model.to_angles(current)
+    combos = torch.cartesian_prod(torch.tensor(_TAIL_TIP_FLEX), torch.tensor((0.0,) + _TAIL_SIDE))  # [C, 2] degrees
+    variants = angles.expand(len(combos), *angles.shape).clone()
+    variants[:, :, _TAIL_BONE, 0] = torch.deg2rad(combos[:, 0])[:, None]
+    variants[:, :, _TAIL_BONE, 1] = torch.deg2rad(combos[:, 1])[:, None]
+    candidates = torch.cat([current[None], model.to_raw(variants)])  # [1 + C, T, 20, 3]
+    kept = float(_frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, current[None], spp=_SEARCH_SPP).sum())
+    best = (kept, None, None)
+    for offset in _TAIL_ROOT_OFFSETS:
+        model.rig.base_joints.copy_(base)
+        model.rig.base_joints[joint] += torch.tensor(offset, dtype=base.dtype)
+        costs, choice = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, spp=_SEARCH_SPP).min(0)
+        if float(costs.sum()) < best[0]:
+            best = (float(costs.sum()), offset, candidates[choice, torch.arange(frames)])
+    model.rig.base_joints.copy_(base)
+    if best[1] is not None:
+        model.rig.base_joints[joint] += torch.tensor(best[1], dtype=base.dtype)
+        model.articulation.copy_(best[2])
+    return {"offset": best[1], "loss": best[0] / frames, "kept_loss": kept / frames}
 
 
 class _Optimiser:
@@ -413,14 +464,13 @@ LIBRARY_LEADS = ("right", "left")
 
 
 def pose_library(skeleton, phases: int = 24) -> torch.Tensor:
-    """Raw articulations [G, L, phases, 20, 3] of the gait library (G = walk, trot, gallop; L = both
+    """Euler angles [G, L, phases, 20, 3] of the gait library (G = walk, trot, gallop; L = both
     leads) at `phases` evenly spaced phases of their cycles, posed for `skeleton`'s proportions."""
     from ponymitsuba.data.gaits import GaitParams, generate_motion
-    from ponymitsuba.rig.rotations import unconstrain_articulation
 
     poses = [[[generate_motion(GaitParams(gait=gait, phase=k / phases, lead=lead), 1, skeleton).rotations[0] for k in range(phases)]
               for lead in LIBRARY_LEADS] for gait in LIBRARY_GAITS]
-    return unconstrain_articulation(torch.stack([torch.stack([torch.stack(p) for p in lead]) for lead in poses]).float())
+    return torch.stack([torch.stack([torch.stack(p) for p in lead]) for lead in poses]).float()
 
 
 @torch.no_grad()
@@ -429,10 +479,8 @@ def _adopt_library_poses(model, rest, faces, w2c, fov, targets: _Targets, cfg: F
     articulation: a gait, a lead, a phase at frame 0 and a phase step per frame (the cycle run
     forwards or backwards at up to 3/24 of a cycle per frame), so the legs start in a temporally
     coherent pose near the right basin (legs far from their pose sit in another one)."""
-    from ponymitsuba.rig.rotations import constrain_articulation
-
     frames = model.articulation.shape[0]
-    library = pose_library(model.instance.skeleton)  # [G, L, P, 20, 3]
+    library = model.to_raw(pose_library(model.instance.skeleton))  # [G, L, P, 20, 3] raw
     flat = library.reshape(-1, *library.shape[-2:])
     current = model.articulation.detach()
     weights = model.rig.weights(rest)
@@ -440,7 +488,7 @@ def _adopt_library_poses(model, rest, faces, w2c, fov, targets: _Targets, cfg: F
     candidates = [current] + [pose.expand_as(current) for pose in flat]
     for start in range(0, len(candidates), chunk):
         raw = torch.stack(candidates[start : start + chunk])  # [C, T, 20, 3]
-        vertices = torch.cat([model.vertices(rest, weights=weights, rotations=constrain_articulation(r)) for r in raw])
+        vertices = torch.cat([model.vertices(rest, weights=weights, rotations=model.to_angles(r)) for r in raw])
         image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed)
         stacked = _Targets(*(x.repeat((len(raw),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
         costs.append(_image_terms(image, stacked, cfg, shade)[0].reshape(len(raw), frames))
@@ -525,14 +573,14 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
     started = time.perf_counter()
 
     def new_model(root_rotation: torch.Tensor, root_translation: torch.Tensor) -> _ClipModel:
-        model = _ClipModel(instance, len(indices), cfg.refine_rig, proportions)
+        model = _ClipModel(instance, len(indices), cfg.refine_rig, proportions, cfg.max_angle_deg)
         with torch.no_grad():
             model.root_rotation.copy_(root_rotation)
             model.root_translation.copy_(root_translation)
             model.albedo_raw.copy_(_initial_albedo(fine))
         return model
 
-    log = {"headings": [], "candidates": [], "library_poses": [], "bone_search": [], "leg_swaps": []}
+    log = {"headings": [], "candidates": [], "library_poses": [], "tail_root": [], "bone_search": [], "leg_swaps": []}
     with progress_bar(total, "fit", disable=not show_progress) as bar:
         steps = _Optimiser(rest, faces, w2c, fov, cfg, bar)
         headings = []
@@ -562,6 +610,8 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
         half = cfg.coarse_steps // 2
         for stage_steps in (half, cfg.coarse_steps - half):
             steps.run(model, params, stage_steps, coarse, True, shade)
+            if cfg.tail_root_search and not log["tail_root"]:
+                log["tail_root"].append(_search_tail_root(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 13))
             if cfg.bone_search:
                 log["bone_search"].append(_search_bones(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
             if cfg.leg_swaps:
