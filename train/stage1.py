@@ -199,8 +199,8 @@ class Stage1LossConfig:
     """Regression of each rendered hypothesis' predicted loss to its loss (public: logit_loss_weight 1)."""
 
     proxy: float = 0.0
-    """Proxy mode: weight of the silhouette chamfer of every hypothesis that Mitsuba does not render (the other
-    hypotheses of the rendered frames, every hypothesis of the other clips)."""
+    """Proxy mode: weight of the mean silhouette chamfer of every hypothesis of every frame (the only loss of the
+    hypotheses and clips that Mitsuba does not render)."""
 
 
 @dataclass
@@ -484,10 +484,8 @@ class Stage1Task(TrainTask):
         }
         total = reconstruction + cfg.losses.hypothesis_score * score
         if proxy is not None and cfg.losses.proxy > 0:
-            # the chamfer trains what Mitsuba does not see: every hypothesis but the rendered one of each rendered frame
-            unrendered = torch.ones_like(proxy)
-            unrendered[:rendered_frames].scatter_(1, chosen[:rendered_frames], 0.0)
-            total = total + cfg.losses.proxy * (proxy * unrendered).sum() / unrendered.sum().clamp_min(1.0)
+            # the chamfer trains every hypothesis, above all those Mitsuba does not render (the others and the other clips)
+            total = total + cfg.losses.proxy * proxy.mean()
         for name, value in regularisers.items():
             total = total + getattr(cfg.losses, name) * value
         if not torch.isfinite(total):
@@ -573,16 +571,16 @@ class Stage1Task(TrainTask):
 
 
 def quick_preset() -> Stage1Config:
-    """CPU minutes: Mitsuba renders 1 clip x 10 frames per step at 128 px (shading), 5 more clips per step train
+    """CPU minutes: Mitsuba renders 1 clip x 10 frames per step at 128 px (shading), 3 more clips per step train
     the viewpoint hypotheses through the renderer-free proxy; the small conv encoder sees image and mask."""
     return Stage1Config(
-        trainer=TrainerConfig(steps=3000, lr=1e-3, batch_clips=6, log_every=10, image_every=200, checkpoint_every=500, eval_every=200, seed=0),
+        trainer=TrainerConfig(steps=3000, lr=1e-3, batch_clips=4, log_every=10, image_every=200, checkpoint_every=500, eval_every=200, seed=0),
         data=Stage1DataConfig(resolution=128, clip_length=10, heldout_clips=8),
         model=PerFrameModelConfig(
             encoder=EncoderConfig(kind="conv", input="image+mask", feature_dim=64, global_dim=128, conv_channels=[16, 32, 64, 128]),
             viewpoint=ViewpointConfig(hypotheses=4, hidden=128, roll_range_deg=10.0),
             articulation=ArticulationConfig(harmonics=8, pe_dim=64, hidden=128, layers=3),
-            deformation=DeformationConfig(hidden=128, layers=3, condition_dim=64, harmonics=4),
+            deformation=DeformationConfig(hidden=64, layers=3, condition_dim=32, harmonics=4),
             albedo=AlbedoConfig(mode="uniform", hidden=64),
         ),
         render=Stage1RenderConfig(spp=4, spp_grad=4, silhouette_samples=4096),
