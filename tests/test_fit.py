@@ -75,3 +75,39 @@ def test_mirrored_legs_pose_the_mirror_image():
     only_front = posed_joints(joints, skeleton, constrain_articulation(mirrored_legs(raw, ("front",))))
     back = list(range(12, 18))  # joints of the back legs (BL, BR)
     assert torch.allclose(only_front[back], posed[back], atol=1e-6) and not torch.allclose(only_front, posed)
+
+
+def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
+    """A front leg swung forward in the target, straight in the fit: the per-frame grid search
+    (`_search_bones`) puts it back where the target has it, scored by the mask losses alone."""
+    import math
+
+    import torch
+    from scipy.ndimage import distance_transform_edt
+
+    from ponymitsuba.instance import builtin_instance
+    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit import _ClipModel, _render, _search_bones, _Targets
+
+    resolution, frames = 64, 2
+    instance = builtin_instance(0, skinning="public")
+    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
+    w2c = torch.tensor(Camera(width=resolution, height=resolution).world_to_camera, dtype=torch.float32)
+    cfg = FitConfig(rgb_weight=0.0)
+    model = _ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
+    with torch.no_grad():
+        model.root_rotation[:, 1] = math.pi / 2  # side view: the legs apart in the image
+        truth = model.to_angles(model.articulation.detach()).clone()
+        truth[:, 10, 0] = math.radians(-35.0)  # front left hip, a value on the search grid
+        truth[:, 9, 0] = math.radians(25.0)  # its knee
+        target = _render(model, model.vertices(rest, rotations=truth), faces, w2c, 25.0, resolution, False, seed=1)[..., 3]
+    masks = (target > 0.5).float()
+    dts = torch.tensor(np.stack([np.stack([distance_transform_edt(m == 0), distance_transform_edt(m > 0)]) for m in masks.numpy()]) / resolution, dtype=torch.float32)
+    targets = _Targets(masks, dts, torch.zeros(frames, resolution, resolution, 3), resolution)
+
+    changed = _search_bones(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
+
+    found = model.to_angles(model.articulation.detach())
+    assert changed["front_left"] == frames, changed
+    np.testing.assert_allclose(np.degrees(found[:, 10, 0].numpy()), -35.0, atol=0.5)
+    np.testing.assert_allclose(np.degrees(found[:, 9, 0].numpy()), 25.0, atol=0.5)

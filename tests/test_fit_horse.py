@@ -7,8 +7,10 @@ truth's 20 landmark vertices), never from the fitting code. The oracle beside it
 least-squares rig fit with known correspondence (rig refinement on), written in the same
 format and scored the same way. Run with -s to see the figures. Slow (about 6-11 minutes).
 
-Issue 5 asks for mask IoU >= 0.85 and PCK@0.1 >= 0.85 in under 10 minutes; the asserts below
-guard what the fit reaches today (README, "Fitting a clip") so that a regression fails.
+Issue 5 asks for mask IoU >= 0.85 and PCK@0.1 >= 0.85 in under 10 minutes; the fit reaches that
+in some runs but not all (README, "Fitting a clip": runs differ because Mitsuba's multi-threaded
+gradient sums are not bitwise reproducible and the greedy searches amplify the difference), so
+the asserts below guard the range measured today, and the time limit, against regressions.
 """
 
 import json
@@ -68,4 +70,6 @@ def test_fit_from_masks_and_shading(gallop):
     scores = score_fit(root / "fit", root / "clip")
     print(f"\nfit: mask IoU {scores['mask_iou']:.3f}, PCK@0.1 {scores['pck@0.1']:.3f}, {seconds:.0f} s")
     assert len(list((root / "fit" / "overlays").glob("*.png"))) == 10 and (root / "fit" / "overlays.mp4").stat().st_size > 0
-    assert scores["mask_iou"] > 0.75 and scores["pck@0.1"] > 0.55
+    print(f"issue 5 acceptance (IoU and PCK >= 0.85, < 600 s): {'met' if scores['mask_iou'] >= 0.85 and scores['pck@0.1'] >= 0.85 and seconds < 600 else 'not met'}")
+    assert scores["mask_iou"] > 0.82 and scores["pck@0.1"] > 0.72
+    assert seconds < 600.0

@@ -81,8 +81,8 @@ class FitConfig:
     legs (front pair, back pair) per frame and keep what lowers the loss (see `mirrored_legs`)."""
     bone_search: bool = True
     """Halfway through and at the end of the coarse stage, search the tail's and each leg's
-    flexion angles per frame on a grid (`BONE_SEARCH_GROUPS`) and keep what lowers the loss:
-    parts that cast no silhouette edge near their target get no gradient from the masks."""
+    angles per frame on a grid (`BONE_SEARCH_GROUPS`) and keep what lowers the loss: parts
+    that cast no silhouette edge near their target get no gradient from the masks."""
     tail_root_search: bool = True
     """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
     the rig, see `_TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower the loss."""
@@ -130,6 +130,8 @@ class FitConfig:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise InputError(f"fit: lr must be positive, got {self.lr}")
+        if not 0.0 < self.max_angle_deg < 180.0:
+            raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
 
 
 # --------------------------------------------------------------------------- targets
@@ -692,12 +694,14 @@ def _write_outputs(out: Path, data, cfg: FitConfig, fov: float, sequence, indice
         pictures.append(picture)
     with torch.no_grad():
         lights, temperature, albedo, scale = model.lights(), float(model.rig.temperature()), model.albedo().tolist(), model.log_scale.exp().tolist()
+        joints = (model.rig.joints() * model.log_scale.exp()).tolist()
     clip = {
         "crop_fov_deg": fov,
         "light": {"direction": (lights.direction / lights.direction.norm()).tolist(), "ambient": float(lights.ambient), "diffuse": float(lights.diffuse)},
         "albedo": albedo,
         "scale": scale,
         "skinning_temperature": temperature,
+        "rest_joints": joints,  # the fitted rig's joints (rest units, after refinement and the tail-pivot search)
     }
     write_text_atomic(out / "poses.json", json.dumps({"config": asdict(cfg), "mesh": instance.input_mesh.name, "clip": clip, "frames": records}, indent=1))
     write_mp4(out / "overlays.mp4", pictures, fps=cfg.video_fps)
