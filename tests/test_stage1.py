@@ -227,3 +227,28 @@ def test_stopped_and_resumed_stage1_run_repeats_the_loss_curve(data_dir, tmp_pat
     resumed = run(tmp_path / "stopped", 4, resume=True)
     assert len(straight) == len(resumed) == 4
     assert resumed == pytest.approx(straight, rel=1e-5, abs=1e-7)
+
+
+def test_quick_preset_under_torchrun_two_ranks_agree(data_dir, tmp_path):
+    """Stage 1 (Mitsuba in each process) under `torchrun --nproc_per_node 2` with gloo: 2 steps, and
+    both ranks hold the same weights afterwards (checksums written by each rank)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run = tmp_path / "ddp"
+    bin_dir = Path(sys.executable).parent
+    overrides = [f"data.resolution={RES}", f"data.clip_length={FRAMES}", "data.heldout_clips=1", "trainer.steps=2",
+                 "trainer.batch_clips=1", "trainer.checkpoint_every=1", "trainer.eval_every=0"]
+    cmd = [str(bin_dir / "torchrun"), "--standalone", "--nproc_per_node", "2", str(bin_dir / "ponymitsuba"), "train", "--config", "quick",
+           "--data", str(data_dir), "--out", str(run), "--quiet"]
+    for item in overrides:
+        cmd += ["--set", item]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    ranks = json.loads((run / "ranks.json").read_text())
+    assert [r["rank"] for r in ranks] == [0, 1] and ranks[0]["pid"] != ranks[1]["pid"]
+    assert ranks[0]["checksum"] == ranks[1]["checksum"]
+    assert [json.loads(line)["step"] for line in (run / "losses.jsonl").read_text().splitlines()] == [0, 1]
