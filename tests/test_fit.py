@@ -111,3 +111,23 @@ def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
     assert changed["front_left"] == frames, changed
     np.testing.assert_allclose(np.degrees(found[:, 10, 0].numpy()), -35.0, atol=0.5)
     np.testing.assert_allclose(np.degrees(found[:, 9, 0].numpy()), 25.0, atol=0.5)
+
+
+def test_smooth_choice_against_brute_force():
+    import itertools
+
+    import torch
+
+    from ponymitsuba.train.fit import smooth_choice
+
+    generator = torch.Generator().manual_seed(0)
+    costs, values = torch.rand(4, 5, generator=generator), torch.rand(4, 5, 2, generator=generator)
+    for weight in (0.0, 0.3, 3.0):
+        def path_cost(path):
+            jumps = sum(float(((values[path[t + 1], t + 1] - values[path[t], t]) ** 2).sum()) for t in range(4))
+            return sum(float(costs[c, t]) for t, c in enumerate(path)) + weight * jumps
+        best = min(itertools.product(range(4), repeat=5), key=path_cost)
+        assert tuple(smooth_choice(costs, values, weight).tolist()) == best
+    # A frame whose image cannot tell (equal costs) follows its neighbours.
+    values = torch.tensor([[[0.0]] * 3, [[1.0]] * 3])
+    assert smooth_choice(torch.tensor([[0.0, 0.5, 0.0], [1.0, 0.5, 1.0]]), values, 0.1).tolist() == [0, 0, 0]

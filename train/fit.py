@@ -83,6 +83,11 @@ class FitConfig:
     """Halfway through and at the end of the coarse stage, search the tail's and each leg's
     angles per frame on a grid (`BONE_SEARCH_GROUPS`) and keep what lowers the loss: parts
     that cast no silhouette edge near their target get no gradient from the masks."""
+    search_smoothness: float = 0.1
+    """Weight of the squared change between frames of the searched angles (radians) when the grid
+    search chooses them, over the whole clip by dynamic programming (`smooth_choice`); 0: each
+    frame on its own. A part the frame's image cannot place (a leg behind another) then follows
+    its neighbours."""
     tail_root_search: bool = True
     """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
     the rig, see `_TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower the loss."""
@@ -376,10 +381,32 @@ def _search_bones(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfi
             variants[:, :, bone, axis] = torch.deg2rad(combos[:, k])[:, None]
         candidates = torch.cat([model.articulation.detach()[None], model.to_raw(variants)])
         costs = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
-        choice = costs.argmin(0)
+        searched = torch.stack([angles[:, bone, axis] for bone, axis, _ in entries], -1)  # [T, G] current, radians
+        values = torch.cat([searched[None], torch.deg2rad(combos)[:, None].expand(-1, frames, -1)])  # [1 + C, T, G]
+        choice = smooth_choice(costs, values, cfg.search_smoothness)
         model.articulation.copy_(candidates[choice, torch.arange(frames)])
         changed[name] = int((choice > 0).sum())
     return changed
+
+
+def smooth_choice(costs: torch.Tensor, values: torch.Tensor, weight: float) -> torch.Tensor:
+    """Candidate per frame [T] minimising sum_t costs[c_t, t] + weight sum_t |values[c_t+1, t+1] -
+    values[c_t, t]|^2 (costs [C, T], values [C, T, G]), by dynamic programming over the clip;
+    weight 0 picks each frame's cheapest candidate."""
+    if weight <= 0 or costs.shape[1] < 2:
+        return costs.argmin(0)
+    frames = costs.shape[1]
+    total = costs[:, 0].double()  # [C] best cost of a path ending in each candidate
+    back = []
+    for t in range(1, frames):
+        jump = torch.cdist(values[:, t - 1].double(), values[:, t].double()) ** 2  # [C prev, C next]
+        best, arg = (total[:, None] + weight * jump).min(0)
+        back.append(arg)
+        total = best + costs[:, t].double()
+    choice = [int(total.argmin())]
+    for arg in reversed(back):
+        choice.append(int(arg[choice[-1]]))
+    return torch.tensor(choice[::-1])
 
 
 # The heuristic skeleton runs the back half of its spine straight from the body's centre to
