@@ -81,8 +81,9 @@ class FitConfig:
     legs (front pair, back pair) per frame and keep what lowers the loss (see `mirrored_legs`)."""
     bone_search: bool = True
     """Halfway through and at the end of the coarse stage, search the tail's and each leg's
-    angles per frame on a grid (`BONE_SEARCH_GROUPS`) and keep what lowers the loss: parts
-    that cast no silhouette edge near their target get no gradient from the masks."""
+    angles on a grid in every frame (`BONE_SEARCH_GROUPS`) and keep the clip-level choice
+    (`search_smoothness`) where it lowers the loss: parts that cast no silhouette edge near
+    their target get no gradient from the masks."""
     search_smoothness: float = 0.1
     """Weight of the squared change between frames of the searched angles (radians) when the grid
     search chooses them, over the whole clip by dynamic programming (`smooth_choice`); 0: each
@@ -331,7 +332,7 @@ def _swap_legs_where_better(model, rest, faces, w2c, fov, targets: _Targets, cfg
     return choice.tolist()
 
 
-# Per-frame searches over the flexion angles (degrees) of bone groups that gradient descent
+# Grid searches over the angles (degrees) of bone groups that gradient descent
 # cannot move into place: a part of the silhouette hidden inside the rest of the animal (a
 # tail hanging in front of the hind legs) or a limb far from the part of the mask it should
 # cover casts no silhouette edge near its target, so the mask losses give it no gradient.
@@ -368,9 +369,9 @@ def _frame_costs(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig
 
 @torch.no_grad()
 def _search_bones(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int) -> dict:
-    """Per frame and per group of `BONE_SEARCH_GROUPS` in turn, try every grid combination of the
-    group's angles and keep the best (the current pose competes too). Returns, per group,
-    how many frames changed."""
+    """Per group of `BONE_SEARCH_GROUPS` in turn, score every grid combination of the group's
+    angles in every frame (the current pose competes too) and choose one per frame over the
+    clip (`smooth_choice`). Returns, per group, how many frames changed."""
     frames = model.articulation.shape[0]
     changed = {}
     for name, entries in BONE_SEARCH_GROUPS:
