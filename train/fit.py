@@ -321,13 +321,7 @@ def _swap_legs_where_better(model, rest, faces, w2c, fov, targets: _Targets, cfg
     raw = model.articulation.detach()
     variants = torch.stack([mirrored_legs(raw, swap) for swap in _LEG_SWAPS])  # [S, T, 20, 3]
     frames = raw.shape[0]
-    rotations = model.to_angles(variants).reshape(len(_LEG_SWAPS) * frames, *raw.shape[1:])
-    weights = model.rig.weights(rest)
-    vertices = torch.cat([model.vertices(rest, weights=weights, rotations=rotations[k * frames : (k + 1) * frames]) for k in range(len(_LEG_SWAPS))])
-    image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed)
-    stacked = _Targets(*(x.repeat((len(_LEG_SWAPS),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
-    per_frame, _ = _image_terms(image, stacked, cfg, shade)
-    choice = per_frame.reshape(len(_LEG_SWAPS), frames).argmin(0)  # [T]
+    choice = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, variants, chunk=len(_LEG_SWAPS)).argmin(0)  # [T]
     model.articulation.copy_(variants[choice, torch.arange(frames)])
     return choice.tolist()
 
@@ -367,6 +361,18 @@ def _frame_costs(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig
     return torch.cat(costs)
 
 
+def _grid_candidates(model, entries) -> tuple[torch.Tensor, torch.Tensor]:
+    """The current raw articulation followed by every grid combination of `entries` ((bone, axis,
+    angles in degrees), ...) set in every frame: raw [1 + C, T, 20, 3] and the combinations [C, G] (degrees)."""
+    current = model.articulation.detach()
+    angles = model.to_angles(current)  # [T, 20, 3]
+    combos = torch.cartesian_prod(*[torch.tensor(grid) for _, _, grid in entries]).reshape(-1, len(entries))
+    variants = angles.expand(len(combos), *angles.shape).clone()  # [C, T, 20, 3]
+    for k, (bone, axis, _) in enumerate(entries):
+        variants[:, :, bone, axis] = torch.deg2rad(combos[:, k])[:, None]
+    return torch.cat([current[None], model.to_raw(variants)]), combos
+
+
 @torch.no_grad()
 def _search_bones(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int) -> dict:
     """Per group of `BONE_SEARCH_GROUPS` in turn, score every grid combination of the group's
@@ -376,11 +382,7 @@ def _search_bones(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfi
     changed = {}
     for name, entries in BONE_SEARCH_GROUPS:
         angles = model.to_angles(model.articulation.detach())  # [T, 20, 3]
-        combos = torch.cartesian_prod(*[torch.tensor(grid) for _, _, grid in entries]).reshape(-1, len(entries))  # [C, G] degrees
-        variants = angles.expand(len(combos), *angles.shape).clone()  # [C, T, 20, 3]
-        for k, (bone, axis, _) in enumerate(entries):
-            variants[:, :, bone, axis] = torch.deg2rad(combos[:, k])[:, None]
-        candidates = torch.cat([model.articulation.detach()[None], model.to_raw(variants)])
+        candidates, combos = _grid_candidates(model, entries)
         costs = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
         searched = torch.stack([angles[:, bone, axis] for bone, axis, _ in entries], -1)  # [T, G] current, radians
         values = torch.cat([searched[None], torch.deg2rad(combos)[:, None].expand(-1, frames, -1)])  # [1 + C, T, G]
@@ -427,12 +429,7 @@ def _search_tail_root(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitC
     joint = int(model.instance.skeleton.bones[_TAIL_BONE][0])
     base = model.rig.base_joints.clone()
     current = model.articulation.detach()
-    angles = model.to_angles(current)
-    combos = torch.cartesian_prod(torch.tensor(_TAIL_TIP_FLEX), torch.tensor((0.0,) + _TAIL_SIDE))  # [C, 2] degrees
-    variants = angles.expand(len(combos), *angles.shape).clone()
-    variants[:, :, _TAIL_BONE, 0] = torch.deg2rad(combos[:, 0])[:, None]
-    variants[:, :, _TAIL_BONE, 1] = torch.deg2rad(combos[:, 1])[:, None]
-    candidates = torch.cat([current[None], model.to_raw(variants)])  # [1 + C, T, 20, 3]
+    candidates, _ = _grid_candidates(model, ((_TAIL_BONE, 0, _TAIL_TIP_FLEX), (_TAIL_BONE, 1, (0.0,) + _TAIL_SIDE)))  # [1 + C, T, 20, 3]
     kept = float(_frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, current[None], spp=_SEARCH_SPP).sum())
     best = (kept, None, None)
     for offset in _TAIL_ROOT_OFFSETS:
@@ -513,16 +510,8 @@ def _adopt_library_poses(model, rest, faces, w2c, fov, targets: _Targets, cfg: F
     library = model.to_raw(pose_library(model.instance.skeleton))  # [G, L, P, 20, 3] raw
     flat = library.reshape(-1, *library.shape[-2:])
     current = model.articulation.detach()
-    weights = model.rig.weights(rest)
-    costs = []  # per pose: [T] image loss of every frame in that pose
-    candidates = [current] + [pose.expand_as(current) for pose in flat]
-    for start in range(0, len(candidates), chunk):
-        raw = torch.stack(candidates[start : start + chunk])  # [C, T, 20, 3]
-        vertices = torch.cat([model.vertices(rest, weights=weights, rotations=model.to_angles(r)) for r in raw])
-        image = _render(model, vertices, faces, w2c, fov, targets.resolution, shade, seed)
-        stacked = _Targets(*(x.repeat((len(raw),) + (1,) * (x.ndim - 1)) for x in (targets.masks, targets.dts, targets.images)), targets.resolution)
-        costs.append(_image_terms(image, stacked, cfg, shade)[0].reshape(len(raw), frames))
-    costs = torch.cat(costs)
+    candidates = torch.cat([current[None], flat[:, None].expand(-1, *current.shape)])  # [1 + poses, T, 20, 3]
+    costs = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, chunk=chunk)  # per pose: [T] image loss
     keep_cost, pose_costs = float(costs[0].sum()), costs[1:].reshape(*library.shape[:3], frames)  # [G, L, P, T]
     phases = library.shape[2]
     t = torch.arange(frames)
