@@ -82,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     video.add_argument("--motion", default=None, help="motion JSON (source motion)")
     video.add_argument("--sequence", default=None, help="npz mesh sequence with vertices (T, V, 3) and faces (source mesh_sequence)")
     video.add_argument("--start", type=int, default=0, help="first frame of the motion or sequence")
-    video.add_argument("--mesh", default=None, help="mesh to animate (default: the built-in animal, proportions from the seed)")
+    video.add_argument("--mesh", default=None, help="mesh file or builtin[:SEED] to animate (default: the built-in animal, proportions from the seed)")
     video.add_argument("--frames", type=int, default=10)
     video.add_argument("--resolution", type=int, default=256)
     video.add_argument("--spp", type=int, default=16)
@@ -103,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("--seed", type=int, default=0)
     dataset.add_argument("--gait", default="cycle", help="cycle (through the gait library), random, or one gait")
     dataset.add_argument("--background-images", default=None)
+    dataset.add_argument("--mesh", default=None, help="one animal for every clip: builtin[:SEED] or a mesh file (default: the built-in animal, proportions drawn per clip)")
     _add_job_options(dataset)
     dataset.set_defaults(func=_run_dataset)
 
@@ -231,7 +232,7 @@ def _run_dataset(args) -> int:
     from ponymitsuba.dataset.jobs import Shard
     from ponymitsuba.dataset.video import DatasetConfig, run_dataset
 
-    cfg = DatasetConfig(clips=args.clips, frames=args.frames, resolution=args.resolution, spp=args.spp, seed=args.seed, gait=args.gait, background_images=args.background_images)
+    cfg = DatasetConfig(clips=args.clips, frames=args.frames, resolution=args.resolution, spp=args.spp, seed=args.seed, gait=args.gait, background_images=args.background_images, mesh=args.mesh)
     summary = run_dataset(cfg, args.out, Shard.parse(args.shard), args.workers, args.overwrite, show_progress=not args.quiet)
     rate = summary["rendered"] * cfg.frames / summary["seconds"] if summary["rendered"] and summary["seconds"] > 0 else 0.0
     print(f"dataset: rendered {summary['rendered']} clip(s), {summary['skipped']} already done, {rate:.2f} frames/s -> {args.out}")

@@ -94,6 +94,23 @@ def test_dataset_shards_equal_one_run(tmp_path):
     assert summary == {"rendered": 0, "skipped": 4, "seconds": summary["seconds"]}
 
 
+def test_dataset_of_one_animal_keeps_its_proportions(tmp_path):
+    from ponymitsuba.dataset.video import _Clip
+    from ponymitsuba.instance import prepare_instance
+
+    def rest(cfg, i):
+        return _Clip(cfg.clip_config(i), np.random.default_rng(i)).rest
+
+    drawn, fixed = DatasetConfig(clips=2), DatasetConfig(clips=2, mesh="builtin:0")
+    assert np.abs(rest(drawn, 0) - rest(drawn, 1)).max() > 1e-2  # proportions drawn per clip
+    builtin0 = prepare_instance("builtin:0", skinning="public").mesh.vertices
+    for i in range(2):
+        assert np.array_equal(rest(fixed, i), builtin0)
+    for bad in ("builtin:x", str(tmp_path / "nope.ply")):
+        with pytest.raises(InputError, match="not found"):
+            run_dataset(DatasetConfig(clips=1, mesh=bad), tmp_path / "bad", show_progress=False)
+
+
 def test_video_shards_assemble_the_same_clip(tmp_path):
     cfg = dict(gait="walk", frames=4, resolution=32, spp=2, seed=9)
     run_video(VideoConfig(**cfg), tmp_path / "whole")

@@ -58,8 +58,8 @@ class VideoConfig:
         motion: motion JSON path (source "motion").
         sequence: npz with `vertices` (T, V, 3), `faces` and `rest_vertices` (source "mesh_sequence").
         start: first frame of the mesh sequence or motion file.
-        mesh: mesh file for gait/motion sources; None = the built-in animal with
-            proportions drawn from the seed.
+        mesh: mesh file, or "builtin[:SEED]", for gait/motion sources; None = the
+            built-in animal with proportions drawn from the seed.
         frames: frames in the clip.
         resolution: frame width and height.
         spp: samples per pixel.
@@ -94,12 +94,19 @@ class VideoConfig:
             raise InputError("motion file not found", self.motion)
         if self.source == "mesh_sequence" and (self.sequence is None or not Path(self.sequence).is_file()):
             raise InputError("mesh sequence not found", self.sequence)
-        if self.mesh is not None and not Path(self.mesh).is_file():
+        if self.mesh is not None and not _is_builtin(self.mesh) and not Path(self.mesh).is_file():
             raise InputError("mesh file not found", self.mesh)
         if self.background not in ("random", "flat", "gradient", "image"):
             raise InputError(f"background must be random, flat, gradient or image, got {self.background!r}")
         if self.background == "image" and not self.background_images:
             raise InputError("background 'image' needs --background-images DIR")
+
+
+def _is_builtin(source: str) -> bool:
+    from ponymitsuba.instance import BUILTIN
+
+    head, _, seed = source.partition(":")
+    return head == BUILTIN and (seed == "" or seed.lstrip("-").isdigit())
 
 
 @dataclass
@@ -334,6 +341,9 @@ class DatasetConfig:
     Attributes:
         clips: number of clips. frames: frames per clip. resolution, spp: as for a clip.
         seed: clip i uses seed (seed * 1000003 + i). gait: "random" or one gait for all clips.
+        mesh: None draws the built-in animal's proportions per clip (from the clip's seed);
+            "builtin:SEED" (the training default instance is builtin:0) or a mesh file
+            animates that one animal in every clip.
     """
 
     clips: int = 40
@@ -343,12 +353,13 @@ class DatasetConfig:
     seed: int = 0
     gait: str = "cycle"
     background_images: str | None = None
+    mesh: str | None = None
 
     def clip_config(self, i: int) -> VideoConfig:
         from ponymitsuba.data.gaits import GAITS
 
         gait = GAITS[i % len(GAITS)] if self.gait == "cycle" else self.gait
-        return VideoConfig(source="gait", gait=gait, frames=self.frames, resolution=self.resolution, spp=self.spp, seed=self.seed * 1000003 + i, background_images=self.background_images)
+        return VideoConfig(source="gait", gait=gait, frames=self.frames, resolution=self.resolution, spp=self.spp, seed=self.seed * 1000003 + i, background_images=self.background_images, mesh=self.mesh)
 
 
 def _render_clip_task(args) -> int:
@@ -361,6 +372,7 @@ def _render_clip_task(args) -> int:
 def run_dataset(cfg: DatasetConfig, out_dir, shard: Shard = Shard(), workers: int = 1, overwrite: bool = False, show_progress: bool = True) -> dict:
     if cfg.clips <= 0 or cfg.frames <= 0 or cfg.resolution <= 0:
         raise InputError(f"clips, frames and resolution must be positive, got {cfg.clips}, {cfg.frames}, {cfg.resolution}")
+    cfg.clip_config(0).validate()
     out = prepare_job_dir(out_dir, "dataset", asdict(cfg), ["clips"], overwrite)
     todo = [i for i in shard.items(cfg.clips) if not clip_done(out / "clips" / f"{i:05d}")]
     skipped = len(shard.items(cfg.clips)) - len(todo)
