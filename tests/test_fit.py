@@ -45,7 +45,20 @@ def test_poses_project_the_written_meshes_onto_the_full_frame_masks(fitted):
         assert mask[px[:, 1], px[:, 0]].mean() > 0.7  # the posed vertices land on the animal in the original frame
     metrics = json.loads((root / "out" / "metrics.json").read_text())
     assert len(metrics["mask_iou_per_frame"]) == 3
+    phases = metrics["search"]["seconds"]  # where the time went
+    assert {"headings", "candidates", "coarse", "fine", "bone_search"} <= phases.keys()
+    assert 0 < sum(phases.values()) <= metrics["seconds"] + 0.05 * len(phases)
     assert len(list((root / "out" / "overlays").glob("*.png"))) == 3
+
+
+def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fitted, tmp_path):
+    root, mesh, _ = fitted
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
+                    coarse_steps=4, fine_steps=2, coarse_candidates=2, bone_search=False, leg_swaps=False, tail_root_search=False)
+    log = fit_clip(root / "clip", mesh, tmp_path / "two", cfg, show_progress=False)["search"]
+    assert [f["candidate_rank"] for f in log["finalists"]] == [0, 1]  # the best two candidates, in order
+    losses = [f["loss"] for f in log["finalists"]]
+    assert log["finalist"] == int(np.argmin(losses))
 
 
 def test_mirrored_legs_pose_the_mirror_image():
@@ -111,6 +124,44 @@ def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
     assert changed["front_left"] == frames, changed
     np.testing.assert_allclose(np.degrees(found[:, 10, 0].numpy()), -35.0, atol=0.5)
     np.testing.assert_allclose(np.degrees(found[:, 9, 0].numpy()), 25.0, atol=0.5)
+
+
+def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():
+    """The target's tail bone pivots 0.3 above and 0.1 behind the heuristic joint, flexed 35
+    degrees: `_search_tail_root` moves the fit's pivot there and finds the flexion."""
+    import math
+
+    import torch
+    from scipy.ndimage import distance_transform_edt
+
+    from ponymitsuba.instance import builtin_instance
+    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit import _TAIL_BONE, _ClipModel, _render, _search_tail_root, _Targets
+
+    resolution, frames, offset = 96, 2, (0.0, 0.3, -0.1)
+    instance = builtin_instance(0, skinning="public")
+    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
+    w2c = torch.tensor(Camera(width=resolution, height=resolution).world_to_camera, dtype=torch.float32)
+    cfg = FitConfig(rgb_weight=0.0)
+    model = _ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
+    joint = int(instance.skeleton.bones[_TAIL_BONE][0])
+    heuristic = model.rig.base_joints[joint].clone()
+    with torch.no_grad():
+        model.root_rotation[:, 1] = math.pi / 2  # side view
+        truth = model.to_angles(model.articulation.detach()).clone()
+        truth[:, _TAIL_BONE, 0] = math.radians(35.0)  # on the search grid
+        model.rig.base_joints[joint] += torch.tensor(offset)
+        target = _render(model, model.vertices(rest, rotations=truth), faces, w2c, 25.0, resolution, False, seed=1)[..., 3]
+        model.rig.base_joints[joint] = heuristic
+    masks = (target > 0.5).float()
+    dts = torch.tensor(np.stack([np.stack([distance_transform_edt(m == 0), distance_transform_edt(m > 0)]) for m in masks.numpy()]) / resolution, dtype=torch.float32)
+    targets = _Targets(masks, dts, torch.zeros(frames, resolution, resolution, 3), resolution)
+
+    found = _search_tail_root(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
+
+    assert found["offset"] == offset and found["loss"] < found["kept_loss"], found
+    np.testing.assert_allclose(model.rig.base_joints[joint].numpy(), (heuristic + torch.tensor(offset)).numpy(), atol=1e-6)
+    np.testing.assert_allclose(np.degrees(model.to_angles(model.articulation.detach())[:, _TAIL_BONE, 0].numpy()), 35.0, atol=0.5)
 
 
 def test_smooth_choice_against_brute_force():

@@ -118,3 +118,21 @@ def test_nan_loss_gradient_is_refused_and_scene_keeps_no_nan():
     # The next render of the same configuration is clean.
     again = render(v.detach(), f, CAM, settings=RenderSettings(mode="mask", seed=1))
     assert torch.isfinite(again).all() and torch.allclose(again, img.detach())
+
+
+def test_released_scenes_are_rebuilt_and_render_the_same():
+    from ponymitsuba.render import release_scenes
+
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.8)
+    camera = Camera(width=24, height=24)
+    faces = torch.tensor(sphere.faces)
+    shifts = torch.linspace(-0.3, 0.3, 6)[:, None] * torch.tensor([1.0, 0.0, 0.0])
+    verts = torch.tensor(sphere.vertices, dtype=torch.float32)[None] + shifts[:, None]  # [6, V, 3]
+    w2c = torch.tensor(camera.world_to_camera, dtype=torch.float32)
+    settings = RenderSettings(mode="mask", width=24, height=24, spp=4, seed=3)
+    six = render(verts, faces, w2c, settings=settings)
+    two = render(verts[:2], faces, w2c, settings=settings)
+    assert release_scenes(keep_frames=2) >= 6  # the 6-frame scene is gone, the 2-frame one kept
+    assert release_scenes(keep_frames=2) == 0
+    assert torch.equal(render(verts, faces, w2c, settings=settings), six)  # rebuilt on demand
+    assert torch.equal(render(verts[:2], faces, w2c, settings=settings), two)

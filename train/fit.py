@@ -73,6 +73,11 @@ class FitConfig:
     """Articulated steps per candidate."""
     coarse_steps: int = 80
     """Adam steps of the coarse stage."""
+    coarse_candidates: int = 1
+    """Candidates (the best after their brief fits) that each go through the coarse stage and its
+    searches; the one with the lowest loss at its end goes on to the fine stage. Each costs a
+    coarse stage; a second one, started from a different candidate, is a second chance against
+    a search or a noisy gradient leading the first astray."""
     pose_library: bool = True
     """Start each candidate from the gait library's motion (walk, trot or gallop, either lead, a
     phase and a phase rate) that matches the clip best, when it beats the rest pose."""
@@ -91,7 +96,8 @@ class FitConfig:
     its neighbours."""
     tail_root_search: bool = True
     """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
-    the rig, see `_TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower the loss."""
+    the rig, see `_TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower the loss.
+    (Searching again at the end of the coarse stage moved nothing in its one measured run.)"""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     lr: float = 0.03
@@ -131,7 +137,7 @@ class FitConfig:
         for name in ("resolution", "coarse_resolution", "hypotheses"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps"):
+        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "coarse_candidates"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
@@ -422,27 +428,44 @@ _TAIL_ROOT_OFFSETS = tuple((0.0, dy, dz) for dy in (0.15, 0.3, 0.45) for dz in (
 
 @torch.no_grad()
 def _search_tail_root(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int) -> dict:
-    """Move the tail bone's rest pivot (a clip-wide change of the rig) to the candidate of
-    `_TAIL_ROOT_OFFSETS` whose best per-frame tail angles give the lowest clip loss, if that
-    beats the current rig. Returns the offset chosen (None: kept) and the losses."""
+    """Move the tail bone's rest pivot (a clip-wide change of the rig) to the place, the heuristic
+    joint or that joint moved by one of `_TAIL_ROOT_OFFSETS`, whose best per-frame tail angles
+    give the lowest clip loss, if that beats the current rig as it is. Returns the chosen
+    offset from the heuristic joint (None: kept) and the losses."""
     frames = model.articulation.shape[0]
     joint = int(model.instance.skeleton.bones[_TAIL_BONE][0])
     base = model.rig.base_joints.clone()
+    heuristic = model.instance.skeleton.joints[joint].to(base.dtype)
     current = model.articulation.detach()
     candidates, _ = _grid_candidates(model, ((_TAIL_BONE, 0, _TAIL_TIP_FLEX), (_TAIL_BONE, 1, (0.0,) + _TAIL_SIDE)))  # [1 + C, T, 20, 3]
     kept = float(_frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, current[None], spp=_SEARCH_SPP).sum())
     best = (kept, None, None)
-    for offset in _TAIL_ROOT_OFFSETS:
+    for offset in ((0.0, 0.0, 0.0),) + _TAIL_ROOT_OFFSETS:
+        pivot = heuristic + torch.tensor(offset, dtype=base.dtype)
+        if torch.allclose(pivot, base[joint], atol=1e-6):
+            continue  # the current rig: `kept` already
         model.rig.base_joints.copy_(base)
-        model.rig.base_joints[joint] += torch.tensor(offset, dtype=base.dtype)
+        model.rig.base_joints[joint] = pivot
         costs, choice = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, spp=_SEARCH_SPP).min(0)
         if float(costs.sum()) < best[0]:
             best = (float(costs.sum()), offset, candidates[choice, torch.arange(frames)])
     model.rig.base_joints.copy_(base)
     if best[1] is not None:
-        model.rig.base_joints[joint] += torch.tensor(best[1], dtype=base.dtype)
+        model.rig.base_joints[joint] = heuristic + torch.tensor(best[1], dtype=base.dtype)
         model.articulation.copy_(best[2])
     return {"offset": best[1], "loss": best[0] / frames, "kept_loss": kept / frames}
+
+
+class _PhaseClock:
+    """Adds the seconds since the previous lap to `into[phase]` (the fit log's time per phase)."""
+
+    def __init__(self, into: dict):
+        self.into, self.last = into, time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.into[phase] = round(self.into.get(phase, 0.0) + now - self.last, 2)
+        self.last = now
 
 
 class _Optimiser:
@@ -566,6 +589,7 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
     """Fit the clip in `data` with the instance `mesh` (a path or 'builtin[:SEED]'); returns the metrics."""
     from ponymitsuba.data.clips import ClipDataConfig, load_sequence
     from ponymitsuba.dataset.jobs import progress_bar
+    from ponymitsuba.render import release_scenes
     from ponymitsuba.scenes.camera import Camera
 
     cfg = cfg or FitConfig()
@@ -588,7 +612,8 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
     shade = cfg.rgb_weight > 0
     keep = max(1, min(cfg.candidates, cfg.hypotheses)) if cfg.candidates > 0 else 1
     twins = 2 if cfg.candidates > 0 else 1
-    total = cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + cfg.coarse_steps + cfg.fine_steps
+    finalist_count = min(max(1, cfg.coarse_candidates), keep * twins)
+    total = cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + cfg.fine_steps
     started = time.perf_counter()
 
     def new_model(root_rotation: torch.Tensor, root_translation: torch.Tensor) -> _ClipModel:
@@ -599,7 +624,8 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
             model.albedo_raw.copy_(_initial_albedo(fine))
         return model
 
-    log = {"headings": [], "candidates": [], "library_poses": [], "tail_root": [], "bone_search": [], "leg_swaps": []}
+    log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "seconds": {}}
+    clock = _PhaseClock(log["seconds"])
     with progress_bar(total, "fit", disable=not show_progress) as bar:
         steps = _Optimiser(rest, faces, w2c, fov, cfg, bar)
         headings = []
@@ -610,32 +636,55 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
             loss = steps.run(model, _stage_params(model, False, False, cfg), cfg.hypothesis_steps, coarse, False, False)
             headings.append((loss, h, model))
             log["headings"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "loss": loss})
+        clock.lap("headings")
         headings.sort(key=lambda item: item[0])
         model = headings[0][2]
+        finalists = [model]
         if cfg.candidates > 0:
-            best = None
+            tried = []
             for _, h, heading in headings[:keep]:
                 for flipped in (False, True):
                     root = _depth_flipped_root(heading.root_rotation, world_to_camera) if flipped else heading.root_rotation.detach()
                     candidate = new_model(root, heading.root_translation.detach())
                     if cfg.pose_library:
                         log["library_poses"].append(_adopt_library_poses(candidate, rest, faces, w2c, fov, coarse, cfg, shade, cfg.seed * 100003 + 5))
+                        release_scenes(len(indices))
+                        clock.lap("pose_library")
                     loss = steps.run(candidate, _stage_params(candidate, True, shade, cfg), cfg.candidate_steps, coarse, True, shade)
+                    clock.lap("candidates")
                     log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "loss": loss})
-                    if best is None or loss < best[0]:
-                        best = (loss, candidate)
-            model = best[1]
+                    tried.append((loss, len(tried), candidate))
+            finalists = [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
+        finished = []
+        for rank, candidate in enumerate(finalists):
+            moves = {"tail_root": [], "bone_search": [], "leg_swaps": []}
+            params = _stage_params(candidate, True, shade, cfg)
+            half = cfg.coarse_steps // 2
+            for stage_steps in (half, cfg.coarse_steps - half):
+                steps.run(candidate, params, stage_steps, coarse, True, shade)
+                clock.lap("coarse")
+                if cfg.tail_root_search and not moves["tail_root"]:
+                    moves["tail_root"].append(_search_tail_root(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 13))
+                    release_scenes(len(indices))
+                    clock.lap("tail_root_search")
+                if cfg.bone_search:
+                    moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
+                    release_scenes(len(indices))
+                    clock.lap("bone_search")
+                if cfg.leg_swaps:
+                    moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
+                    release_scenes(len(indices))
+                    clock.lap("leg_swaps")
+            with torch.no_grad():  # every finalist scored by the same render (seed) at the fine size
+                loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 17)[0])
+            finished.append((loss, rank, candidate, moves))
+            log["finalists"].append({"candidate_rank": rank, "loss": loss})
+        _, rank, model, moves = min(finished, key=lambda item: item[:2])
+        log.update(moves)  # the searches' choices of the finalist that goes on
+        log["finalist"] = rank
         params = _stage_params(model, True, shade, cfg)
-        half = cfg.coarse_steps // 2
-        for stage_steps in (half, cfg.coarse_steps - half):
-            steps.run(model, params, stage_steps, coarse, True, shade)
-            if cfg.tail_root_search and not log["tail_root"]:
-                log["tail_root"].append(_search_tail_root(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 13))
-            if cfg.bone_search:
-                log["bone_search"].append(_search_bones(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
-            if cfg.leg_swaps:
-                log["leg_swaps"].append(_swap_legs_where_better(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
         steps.run(model, params, cfg.fine_steps, fine, True, shade)
+        clock.lap("fine")
     with torch.no_grad():
         _, image = _loss(model, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003)
     seconds = time.perf_counter() - started

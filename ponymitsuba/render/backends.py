@@ -80,6 +80,13 @@ class PerFrameBackend:
                 self.pool.append(TrainingScene(self.key, self.faces))
         return self.pool[:frames]
 
+    def release(self, keep_frames: int | None) -> int:
+        """Drop the frame slots beyond the first `keep_frames` (all: None); returns how many."""
+        keep = 0 if keep_frames is None else keep_frames
+        dropped = max(0, len(self.pool) - keep)
+        del self.pool[keep:]
+        return dropped
+
     def _write(self, scene, arrays: FrameArrays, b: int) -> dict:
         shading = arrays.albedo is not None
         light = (arrays.light_direction[b], arrays.ambient[b], arrays.diffuse[b]) if shading else None
@@ -135,6 +142,13 @@ class BatchedBackend:
         if frames not in self.scenes:
             self.scenes[frames] = BatchScene(self.faces, self.key.num_vertices, frames, with_albedo=self.key.mode == "shading")
         return self.scenes[frames]
+
+    def release(self, keep_frames: int | None) -> int:
+        """Drop the batch scenes of every size but `keep_frames` (all: None); returns their frames."""
+        sizes = [frames for frames in self.scenes if frames != keep_frames]
+        for frames in sizes:
+            del self.scenes[frames]
+        return sum(sizes)
 
     def _lights(self, arrays: FrameArrays, grad: bool):
         mi = mitsuba()

@@ -182,6 +182,22 @@ def _backend_for(settings: RenderSettings, faces: torch.Tensor, num_vertices: in
     return backend
 
 
+def release_scenes(keep_frames: int | None = None) -> int:
+    """Free the cached scenes of every batch size but `keep_frames` (None: all of them); returns
+    the frame slots freed. A later render of a freed size builds its scene again.
+
+    Call it after rendering one-off large batches (a grid search scores 80 frames at once).
+    Mitsuba's vectorised calls dispatch over every live shape, so such scenes, left in the
+    cache, slow every later render of the small batch: measured on the fit, its fine-stage
+    steps took 1.4 times as long after the searches (0.99 s against 0.69 s a step).
+    """
+    import gc
+
+    freed = sum(backend.release(keep_frames) for backend in _backend_cache.values())
+    gc.collect()  # the scenes' shapes must be destroyed, not just unreferenced, to leave the registry
+    return freed
+
+
 class _MitsubaRender(torch.autograd.Function):
     """Camera-space vertices, light and albedo -> RGBA images."""
 
