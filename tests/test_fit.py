@@ -162,6 +162,37 @@ def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():
     assert found["offset"] == offset and found["loss"] < found["kept_loss"], found
     np.testing.assert_allclose(model.rig.base_joints[joint].numpy(), (heuristic + torch.tensor(offset)).numpy(), atol=1e-6)
     np.testing.assert_allclose(np.degrees(model.to_angles(model.articulation.detach())[:, _TAIL_BONE, 0].numpy()), 35.0, atol=0.5)
+    assert not found["hanging_tail"]  # the built-in animal's tail sticks out
+
+
+def test_a_hanging_tail_always_leaves_the_heuristic_pivot(monkeypatch):
+    """With the tail taken for a hanging one, the heuristic pivot does not compete, even where
+    the target was posed with it; from a moved pivot the search may go back to it."""
+    import math
+
+    import torch
+
+    import ponymitsuba.train.fit as fit
+    from ponymitsuba.instance import builtin_instance
+    from ponymitsuba.scenes.camera import Camera
+
+    resolution, frames = 48, 1
+    instance = builtin_instance(0, skinning="public")
+    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
+    w2c = torch.tensor(Camera(width=resolution, height=resolution).world_to_camera, dtype=torch.float32)
+    cfg = FitConfig(rgb_weight=0.0)
+    model = fit._ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
+    with torch.no_grad():
+        model.root_rotation[:, 1] = math.pi / 2
+        truth = model.to_angles(model.articulation.detach()).clone()
+        truth[:, fit._TAIL_BONE, 0] = math.radians(35.0)  # on the search grid
+        masks = (fit._render(model, model.vertices(rest, rotations=truth), faces, w2c, 25.0, resolution, False, seed=1)[..., 3] > 0.5).float()
+    targets = fit._Targets(masks, torch.zeros(frames, 2, resolution, resolution), torch.zeros(frames, resolution, resolution, 3), resolution)
+    monkeypatch.setattr(fit, "_HANGING_TAIL_DROP", -10.0)
+    moved = fit._search_tail_root(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
+    assert moved["hanging_tail"] and moved["offset"] in fit._TAIL_ROOT_OFFSETS, moved
+    back = fit._search_tail_root(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
+    assert back["offset"] == (0.0, 0.0, 0.0), back  # the target's own pivot wins once it may compete
 
 
 def test_smooth_choice_against_brute_force():

@@ -424,22 +424,35 @@ def smooth_choice(costs: torch.Tensor, values: torch.Tensor, weight: float) -> t
 # +y up, -z back), each tried with a grid of the last bone's angles.
 _TAIL_BONE = 4
 _TAIL_ROOT_OFFSETS = tuple((0.0, dy, dz) for dy in (0.15, 0.3, 0.45) for dz in (0.0, -0.1))
+# A rear-most point this far (rest units; the longest side is 2) below the back's middle
+# joint is the tip of a hanging tail: the pivot must move, so the heuristic one does not compete.
+# Measured: the horse gallop's rest mesh 0.63, the built-in animal 0.05-0.26. On the horse clip
+# the search kept the heuristic pivot in 4 of 7 runs by a margin of noise, and those runs left
+# the tail down in 7-9 of 10 frames (1-3 in the runs that moved it; 2 and 6 in the two runs
+# with this rule, which moved it by the smallest offset).
+_HANGING_TAIL_DROP = 0.4
+_BACK_MIDDLE_BONE = 7
 
 
 @torch.no_grad()
 def _search_tail_root(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int) -> dict:
     """Move the tail bone's rest pivot (a clip-wide change of the rig) to the place, the heuristic
     joint or that joint moved by one of `_TAIL_ROOT_OFFSETS`, whose best per-frame tail angles
-    give the lowest clip loss, if that beats the current rig as it is. Returns the chosen
-    offset from the heuristic joint (None: kept) and the losses."""
+    give the lowest clip loss, if that beats the current rig as it is (a hanging tail's
+    heuristic pivot does not compete, see `_HANGING_TAIL_DROP`). Returns the chosen offset
+    from the heuristic joint (None: kept) and the losses."""
     frames = model.articulation.shape[0]
-    joint = int(model.instance.skeleton.bones[_TAIL_BONE][0])
+    skeleton = model.instance.skeleton
+    joint = int(skeleton.bones[_TAIL_BONE][0])
     base = model.rig.base_joints.clone()
-    heuristic = model.instance.skeleton.joints[joint].to(base.dtype)
+    heuristic = skeleton.joints[joint].to(base.dtype)
+    back_height = float(skeleton.joints[int(skeleton.bones[_BACK_MIDDLE_BONE][0]), 1])
+    hanging = back_height - float(skeleton.joints[int(skeleton.bones[_TAIL_BONE][1]), 1]) > _HANGING_TAIL_DROP
     current = model.articulation.detach()
     candidates, _ = _grid_candidates(model, ((_TAIL_BONE, 0, _TAIL_TIP_FLEX), (_TAIL_BONE, 1, (0.0,) + _TAIL_SIDE)))  # [1 + C, T, 20, 3]
     kept = float(_frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, current[None], spp=_SEARCH_SPP).sum())
-    best = (kept, None, None)
+    at_heuristic = torch.allclose(base[joint], heuristic, atol=1e-6)
+    best = (math.inf if hanging and at_heuristic else kept, None, None)
     for offset in ((0.0, 0.0, 0.0),) + _TAIL_ROOT_OFFSETS:
         pivot = heuristic + torch.tensor(offset, dtype=base.dtype)
         if torch.allclose(pivot, base[joint], atol=1e-6):
@@ -453,7 +466,7 @@ def _search_tail_root(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitC
     if best[1] is not None:
         model.rig.base_joints[joint] = heuristic + torch.tensor(best[1], dtype=base.dtype)
         model.articulation.copy_(best[2])
-    return {"offset": best[1], "loss": best[0] / frames, "kept_loss": kept / frames}
+    return {"offset": best[1], "loss": best[0] / frames, "kept_loss": kept / frames, "hanging_tail": hanging}
 
 
 class _PhaseClock:
