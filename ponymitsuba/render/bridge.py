@@ -184,7 +184,8 @@ def _backend_for(settings: RenderSettings, faces: torch.Tensor, num_vertices: in
 
 def release_scenes(keep_frames: int | None = None) -> int:
     """Free the cached scenes of every batch size but `keep_frames` (None: all of them); returns
-    the frame slots freed. A later render of a freed size builds its scene again.
+    the frame slots freed. A later render of a freed size builds its scene again. Call it
+    between renders, not between a render and its backward pass.
 
     Call it after rendering one-off large batches (a grid search scores 80 frames at once).
     Mitsuba's vectorised calls dispatch over every live shape, so such scenes, left in the
