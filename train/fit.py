@@ -639,7 +639,7 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
 
     log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "seconds": {}}
     clock = _PhaseClock(log["seconds"])
-    with progress_bar(total, "fit", disable=not show_progress) as bar:
+    with progress_bar(total, "fit", disable=not show_progress, unit="step") as bar:
         steps = _Optimiser(rest, faces, w2c, fov, cfg, bar)
         headings = []
         for h in range(cfg.hypotheses):

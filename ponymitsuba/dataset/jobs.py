@@ -108,8 +108,8 @@ def single_threaded_torch():
         torch.set_num_threads(previous)
 
 
-def progress_bar(total: int, description: str, disable: bool = False):
-    """A tqdm bar counting frames, with frames per second."""
+def progress_bar(total: int, description: str, disable: bool = False, unit: str = "frame"):
+    """A tqdm bar counting frames (or another `unit`), with their rate."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=description, unit="frame", disable=disable, dynamic_ncols=True)
+    return tqdm(total=total, desc=description, unit=unit, disable=disable, dynamic_ncols=True)
