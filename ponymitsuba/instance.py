@@ -69,12 +69,22 @@ class Instance:
         return pose(rest, self.skeleton, rotations, root_rotation, root_translation, weights=weights, root_format="axis_angle")
 
 
+def builtin_seed(source: str | os.PathLike) -> int | None:
+    """The seed of a 'builtin[:SEED]' source (0 for plain 'builtin'); None for anything else (a path)."""
+    head, colon, seed = os.fspath(source).partition(":")
+    if head != BUILTIN:
+        return None
+    if not colon:
+        return 0
+    return int(seed) if seed.lstrip("-").isdigit() else None
+
+
 def _load_source(source: str | os.PathLike) -> TriMesh:
     text = os.fspath(source)
-    if text == BUILTIN or text.startswith(BUILTIN + ":"):
+    seed = builtin_seed(text)
+    if seed is not None:
         from ponymitsuba.mesh.procedural import make_quadruped
 
-        seed = int(text.split(":", 1)[1]) if ":" in text else 0
         mesh = make_quadruped(seed=seed)
         mesh.name = f"builtin:{seed}"
         return mesh

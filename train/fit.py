@@ -583,10 +583,10 @@ def crop_fov(frame_fov_deg: float | None, frames) -> float:
 
 
 def _prepare(mesh: str, cfg: FitConfig):
-    from ponymitsuba.instance import BUILTIN, prepare_instance
+    from ponymitsuba.instance import builtin_seed, prepare_instance
     from ponymitsuba.mesh.clean import CleanOptions
 
-    builtin = str(mesh).split(":")[0] == BUILTIN
+    builtin = builtin_seed(mesh) is not None
     options = None
     if not builtin and cfg.fit_faces:
         from ponymitsuba.instance import _load_source
@@ -639,6 +639,11 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
 
     log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "seconds": {}}
     clock = _PhaseClock(log["seconds"])
+
+    def searched(phase: str) -> None:
+        release_scenes(len(indices))  # the search's large batch scenes would slow every later step
+        clock.lap(phase)
+
     with progress_bar(total, "fit", disable=not show_progress, unit="step") as bar:
         steps = _Optimiser(rest, faces, w2c, fov, cfg, bar)
         headings = []
@@ -661,8 +666,7 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
                     candidate = new_model(root, heading.root_translation.detach())
                     if cfg.pose_library:
                         log["library_poses"].append(_adopt_library_poses(candidate, rest, faces, w2c, fov, coarse, cfg, shade, cfg.seed * 100003 + 5))
-                        release_scenes(len(indices))
-                        clock.lap("pose_library")
+                        searched("pose_library")
                     loss = steps.run(candidate, _stage_params(candidate, True, shade, cfg), cfg.candidate_steps, coarse, True, shade)
                     clock.lap("candidates")
                     log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "loss": loss})
@@ -678,16 +682,13 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
                 clock.lap("coarse")
                 if cfg.tail_root_search and not moves["tail_root"]:
                     moves["tail_root"].append(_search_tail_root(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 13))
-                    release_scenes(len(indices))
-                    clock.lap("tail_root_search")
+                    searched("tail_root_search")
                 if cfg.bone_search:
                     moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
-                    release_scenes(len(indices))
-                    clock.lap("bone_search")
+                    searched("bone_search")
                 if cfg.leg_swaps:
                     moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
-                    release_scenes(len(indices))
-                    clock.lap("leg_swaps")
+                    searched("leg_swaps")
             with torch.no_grad():  # every finalist scored by the same render (seed) at the fine size
                 loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 17)[0])
             finished.append((loss, rank, candidate, moves))

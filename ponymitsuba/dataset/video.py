@@ -86,6 +86,8 @@ class VideoConfig:
     background_images: str | None = None
 
     def validate(self) -> None:
+        from ponymitsuba.instance import builtin_seed
+
         if self.source not in SOURCES:
             raise InputError(f"video source must be one of {SOURCES}, got {self.source!r}")
         if self.resolution <= 0 or self.frames <= 0 or self.spp <= 0:
@@ -94,19 +96,12 @@ class VideoConfig:
             raise InputError("motion file not found", self.motion)
         if self.source == "mesh_sequence" and (self.sequence is None or not Path(self.sequence).is_file()):
             raise InputError("mesh sequence not found", self.sequence)
-        if self.mesh is not None and not _is_builtin(self.mesh) and not Path(self.mesh).is_file():
+        if self.mesh is not None and builtin_seed(self.mesh) is None and not Path(self.mesh).is_file():
             raise InputError("mesh file not found", self.mesh)
         if self.background not in ("random", "flat", "gradient", "image"):
             raise InputError(f"background must be random, flat, gradient or image, got {self.background!r}")
         if self.background == "image" and not self.background_images:
             raise InputError("background 'image' needs --background-images DIR")
-
-
-def _is_builtin(source: str) -> bool:
-    from ponymitsuba.instance import BUILTIN
-
-    head, _, seed = source.partition(":")
-    return head == BUILTIN and (seed == "" or seed.lstrip("-").isdigit())
 
 
 @dataclass
