@@ -32,6 +32,7 @@ __all__ = [
     "articulation_smoothness",
     "deformation_regulariser",
     "eroded_intersection",
+    "exterior_distance_transform",
     "hypothesis_score_loss",
     "interior_distance_transform",
     "kl_divergence",
@@ -170,6 +171,15 @@ def silhouette_chamfer(points_uv: torch.Tensor, target_uv: torch.Tensor, exterio
                             points_uv.reshape(frames * hypotheses, count, 2))  # [F H, M, P]
     uncovered = distances.min(-1).values.mean(-1).view(frames, hypotheses) / image_size
     return outside + uncovered
+
+
+def exterior_distance_transform(masks: torch.Tensor) -> torch.Tensor:
+    """Distance of each background pixel to the nearest foreground pixel, divided by the width (`ClipDataset`'s
+    "dts"): masks [..., H, W] (foreground > 0.5) -> same shape, float32, 0 on the foreground."""
+    array = np.asarray(masks.detach().cpu(), dtype=np.float32) > 0.5
+    flat = array.reshape((-1,) + array.shape[-2:])
+    out = np.stack([ndimage.distance_transform_edt(~mask) / array.shape[-1] for mask in flat]).astype(np.float32)
+    return torch.from_numpy(out.reshape(array.shape))
 
 
 def interior_distance_transform(masks: torch.Tensor) -> torch.Tensor:

@@ -40,6 +40,17 @@ def test_interior_distance_transform_full_mask_uses_the_border():
     assert dt[0, 0].item() == pytest.approx(1.0 / 3.0)
 
 
+def test_exterior_distance_transform_single_pixel():
+    mask = torch.zeros(2, 5, 5)
+    mask[0, 2, 2] = 1.0
+    mask[1, 0, 4] = 1.0
+    dt = L.exterior_distance_transform(mask)
+    ys, xs = torch.meshgrid(torch.arange(5.0), torch.arange(5.0), indexing="ij")
+    assert torch.allclose(dt[0], ((ys - 2) ** 2 + (xs - 2) ** 2).sqrt() / 5.0)  # euclidean distance to the one pixel
+    assert torch.allclose(dt[1], (ys**2 + (xs - 4) ** 2).sqrt() / 5.0)
+    assert dt.dtype == torch.float32
+
+
 def test_eroded_intersection():
     pred = torch.zeros(1, 5, 5)
     pred[0, 1:4, 1:4] = 0.3  # any coverage > 0 counts, as in the public code

@@ -33,6 +33,7 @@ def small_config(**losses) -> Stage1Config:
     cfg.model.deformation.hidden, cfg.model.viewpoint.hidden = 16, 16
     cfg.render.spp, cfg.render.spp_grad, cfg.render.silhouette_samples = 2, 2, 1024
     cfg.torch_threads = None  # leave the test process' thread count alone
+    cfg.refine.steps = 0  # the network's own prediction (tests/test_refine.py covers the refinement)
     for name, value in losses.items():
         setattr(cfg.losses, name, value)
     return cfg

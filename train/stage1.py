@@ -29,7 +29,10 @@ counts scaled to CPU-sized runs):
   the chamfer alone, which costs milliseconds where Mitsuba's backward pass
   costs about a second per 10-frame clip on a CPU.
 
-At evaluation the hypothesis with the lowest predicted loss is rendered.
+At evaluation the hypothesis with the lowest predicted loss is rendered,
+after `refine.steps` steps of the renderer-free silhouette refinement of
+`model.refine` when that is > 0 (the quick preset: 100); `evaluate` reports
+the IoU with it (``mask_iou``) and without it (``mask_iou_network``).
 
 Data: `build_datasets(DIR)` reads the clip folders of DIR/clips (a `render
 dataset` folder) or of DIR itself, holds out the last `data.heldout_clips`
@@ -55,6 +58,7 @@ from ponymitsuba.model.deformation import DeformationConfig
 from ponymitsuba.model.encoder import EncoderConfig, srgb_encode
 from ponymitsuba.model.heads import AlbedoConfig, ViewpointConfig
 from ponymitsuba.model.per_frame import PerFrameModel, PerFrameModelConfig
+from ponymitsuba.model.refine import SilhouetteRefineConfig
 from ponymitsuba.train.task import ExperimentConfig, StepOutput, TrainerConfig, TrainTask, register_preset, register_task
 
 __all__ = [
@@ -228,6 +232,10 @@ class Stage1Config(ExperimentConfig):
     losses: Stage1LossConfig = field(default_factory=Stage1LossConfig)
     """Loss weights."""
 
+    refine: SilhouetteRefineConfig = field(default_factory=SilhouetteRefineConfig)
+    """Prediction (evaluation): per-frame refinement of the chosen hypothesis by the silhouette chamfer against the
+    frame's mask (`model.refine`; steps 0: the network's pose as it is). Training does not use it."""
+
     torch_threads: int | None = 1
     """torch intra-op threads set when the task is built (None: leave torch's setting). On a shared 2-core CPU one
     thread is 5-20x faster for these small networks: OpenMP threads spin-wait for a busy core. Mitsuba keeps its own
@@ -303,6 +311,7 @@ class Stage1Task(TrainTask):
             raise InputError(f"hypotheses.score_target must be 'classify' or 'regress', got {config.hypotheses.score_target!r}")
         if config.losses.rgb_space not in ("linear", "srgb"):
             raise InputError(f"losses.rgb_space must be 'linear' or 'srgb', got {config.losses.rgb_space!r}")
+        config.refine.validate()
         self._instance = None
 
     # ----------------------------------------------------------------- building
@@ -528,43 +537,77 @@ class Stage1Task(TrainTask):
         grid = torch.cat([torch.cat(list(row), -1) for row in rows], -2)  # [3, 3R, nR]
         return {"stage1": grid.float().clamp(0.0, 1.0)}
 
-    def predict_masks(self, model, images: torch.Tensor, masks: torch.Tensor | None = None, seed: int | None = None) -> torch.Tensor:
-        """[N, K, 3, R, R] (and the masks [N, K, 1, R, R] for a model that takes them) -> [N K, R, R] soft masks
-        of each frame's best hypothesis (no gradient)."""
-        core = _core(model)
+    def predict_vertices(self, model, batch: dict, refine: bool = True) -> torch.Tensor:
+        """The posed mesh of each frame's best-scored hypothesis, [N K, V, 3] world space (no gradient).
+
+        batch: "images" [N, K, 3, R, R] (and "masks" [N, K, 1, R, R]: needed by a model that takes them and by the
+        refinement; "dts" [N, K, 1, R, R] is computed from the masks where absent). With `refine` and
+        `refine.steps` > 0 the hypotheses are refined against the masks (`model.refine`)."""
+        from ponymitsuba.model.refine import refine_chosen_hypothesis
+
+        core, masks = _core(model), batch.get("masks")
         if getattr(core, "uses_masks", False) and masks is None:
             raise InputError("this model takes the frames' masks as input (model.encoder.input 'image+mask')")
         with torch.no_grad():
-            out = model(images, masks if getattr(core, "uses_masks", False) else None)
+            out = model(batch["images"], masks if getattr(core, "uses_masks", False) else None)
             best = out["predicted_loss"].argmin(1)
-            vertices = core.posed_vertices(out, best[:, None])[:, 0]  # [F, V, 3]
-            cameras = core.world_to_camera.expand(vertices.shape[0], 4, 4)
-            seed = self.config.render.eval_seed if seed is None else seed
+            if not (refine and self.config.refine.steps > 0):
+                return core.posed_vertices(out, best[:, None])[:, 0]
+            if masks is None:
+                raise InputError("refine.steps > 0 needs the frames' masks (set refine.steps=0 to predict without them)")
+            dts = batch["dts"] if "dts" in batch else L.exterior_distance_transform(masks)
+            refined = refine_chosen_hypothesis(core, out, best, _pixels(masks)[:, 0], _pixels(dts)[:, 0], self.config.refine)
+            return core.posed_vertices(refined, torch.zeros_like(best)[:, None])[:, 0]
+
+    def render_masks(self, model, vertices: torch.Tensor, seed: int | None = None) -> torch.Tensor:
+        """[F, V, 3] posed meshes -> [F, R, R] soft masks through Mitsuba (no gradient; the eval seed by default)."""
+        core = _core(model)
+        cameras = core.world_to_camera.expand(vertices.shape[0], 4, 4)
+        seed = self.config.render.eval_seed if seed is None else seed
+        with torch.no_grad():
             rendered = self._render(vertices, core.faces, cameras, None, None, self._settings(seed, mode="mask"))
         return rendered[..., 3]
+
+    def predict_masks(self, model, images: torch.Tensor, masks: torch.Tensor | None = None, seed: int | None = None,
+                      refine: bool = True) -> torch.Tensor:
+        """[N, K, 3, R, R] (and the masks [N, K, 1, R, R]) -> [N K, R, R] soft masks of each frame's best
+        hypothesis (refined when `refine` and refine.steps > 0; no gradient)."""
+        batch = {"images": images} if masks is None else {"images": images, "masks": masks}
+        return self.render_masks(model, self.predict_vertices(model, batch, refine), seed)
 
     def evaluate(self, model, dataset) -> dict[str, float]:
         """Mean mask IoU (SPEC section 7, binarised at 0.5) over every frame of the held-out clips.
 
         A model with an 'image+mask' encoder gets each frame's mask as an input, as it gets the crop chosen
-        from it; the IoU then measures how well the 3D reconstruction explains that silhouette."""
+        from it; the IoU then measures how well the 3D reconstruction explains that silhouette. With
+        refine.steps > 0, ``mask_iou`` is that of the refined prediction and ``mask_iou_network`` that of the
+        network's own."""
         from ponymitsuba.metrics import mask_iou
 
+        refining = self.config.refine.steps > 0
         was_training = model.training
         model.eval()
-        ious = []
+        ious: dict[str, list[float]] = {"mask_iou": [], "mask_iou_network": []}
         try:
             for index in range(len(dataset)):
                 item = dataset[index]
-                predicted = self.predict_masks(model, item["images"][None], item["masks"][None])
-                for t in range(predicted.shape[0]):
-                    ious.append(mask_iou(predicted[t], item["masks"][t, 0]))
+                batch = {k: item[k][None] for k in ("images", "masks", "dts") if k in item}
+                predictions = {"mask_iou_network": self.predict_masks(model, batch["images"], batch.get("masks"), refine=False)}
+                if refining:
+                    predictions["mask_iou"] = self.render_masks(model, self.predict_vertices(model, batch))
+                else:
+                    predictions["mask_iou"] = predictions["mask_iou_network"]
+                for name, predicted in predictions.items():
+                    ious[name] += [mask_iou(predicted[t], item["masks"][t, 0]) for t in range(predicted.shape[0])]
         finally:
             model.train(was_training)
-        if not ious:
+        if not ious["mask_iou"]:
             warnings.warn("evaluate: the held-out set has no frames", stacklevel=2)
             return {}
-        return {"mask_iou": float(np.mean(ious)), "frames": float(len(ious))}
+        result = {"mask_iou": float(np.mean(ious["mask_iou"])), "frames": float(len(ious["mask_iou"]))}
+        if refining:
+            result["mask_iou_network"] = float(np.mean(ious["mask_iou_network"]))
+        return result
 
 
 # --------------------------------------------------------------------------- presets
@@ -586,6 +629,7 @@ def quick_preset() -> Stage1Config:
         render=Stage1RenderConfig(spp=4, spp_grad=4, silhouette_samples=4096),
         hypotheses=HypothesisConfig(mode="proxy", render_clips=1, score_target="classify"),
         losses=Stage1LossConfig(proxy=20.0),
+        refine=SilhouetteRefineConfig(steps=100),
     )
 
 

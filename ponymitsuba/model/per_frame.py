@@ -150,7 +150,8 @@ class PerFrameModel(nn.Module):
         predicted_loss [F, H], rotation [F, H, 3, 3], translation [F, H, 3],
         azimuth / elevation [F, H], angles [F, H, B, 3] (bone Euler angles),
         raw_articulation [F, H, B, 3], bone_transforms [F, H, B, 3, 4] (skinning transforms in the
-        object frame), rest_vertices [F, V, 3] (the deformed rest mesh of each frame's clip),
+        object frame), rest_vertices [F, V, 3] / rest_joints [F, J, 3] (the deformed rest mesh and joints of each
+        frame's clip),
         offsets [N, V, 3] (shape deformation), light_direction [F, 3],
         ambient [F], diffuse [F], albedo [F, V, 3].
         """
@@ -196,6 +197,7 @@ class PerFrameModel(nn.Module):
             "raw_articulation": raw,
             "bone_transforms": transforms,
             "rest_vertices": rest_frames,
+            "rest_joints": joints_frames,
             "offsets": offsets,
             "light_direction": light.direction,
             "ambient": light.ambient,
