@@ -107,3 +107,25 @@ def test_evaluate_reports_the_refined_and_the_network_iou(setup):
     assert set(with_refinement) == {"mask_iou", "mask_iou_network", "frames"} and set(without) == {"mask_iou", "frames"}
     assert with_refinement["mask_iou_network"] == pytest.approx(without["mask_iou"])
     assert with_refinement["mask_iou"] > without["mask_iou"] + 0.1
+
+
+def test_per_clip_scale_recovers_longer_legs(setup):
+    task, model, out, chosen, _, _ = setup
+    stretch = torch.tensor([1.0, 1.2, 1.1])  # taller (longer legs and neck), longer body (depth can stand in for it)
+    pick = lambda key: out[key].gather(1, chosen.view(-1, 1, *([1] * (out[key].dim() - 2))).expand(-1, 1, *out[key].shape[2:]))
+    joints, rest = out["rest_joints"] * stretch, out["rest_vertices"] * stretch
+    target = {"bone_transforms": forward_kinematics(joints[:, None], model.skeleton, pick("angles"))[..., :3, :],
+              "rotation": pick("rotation"), "translation": pick("translation"), "rest_vertices": rest}
+    zero = torch.zeros(FRAMES, 1, dtype=torch.int64)
+    masks = (task.render_masks(model, model.posed_vertices(target, zero)[:, 0]) >= 0.5).float()
+    dts = L.exterior_distance_transform(masks)
+    settings = dict(steps=150, points=2502, targets=1024)
+    fixed = refine_chosen_hypothesis(model, out, chosen, masks, dts, SilhouetteRefineConfig(**settings))
+    scaled = refine_chosen_hypothesis(model, out, chosen, masks, dts, SilhouetteRefineConfig(scale=True, **settings), frames_per_clip=FRAMES)
+    assert torch.equal(fixed["scale"], torch.ones(FRAMES, 3)) and torch.allclose(scaled["scale"], scaled["scale"][:1])  # one per clip
+    assert abs(float(scaled["scale"][0, 1]) - 1.2) < 0.07, scaled["scale"][0]  # the height the side view shows (1.17)
+    assert (scaled["scale"].log().abs() <= 0.3 + 1e-6).all()
+    iou_scaled = sum(_ious(task, model, scaled, torch.zeros_like(chosen), masks)) / FRAMES
+    assert iou_scaled > 0.88  # (the fixed-shape refinement gets close too, by moving and bending: 0.90 vs 0.90)
+    with pytest.raises(InputError, match="whole clips"):
+        refine_chosen_hypothesis(model, out, chosen, masks, dts, SilhouetteRefineConfig(steps=1), frames_per_clip=2)

@@ -556,7 +556,8 @@ class Stage1Task(TrainTask):
             if masks is None:
                 raise InputError("refine.steps > 0 needs the frames' masks (set refine.steps=0 to predict without them)")
             dts = batch["dts"] if "dts" in batch else L.exterior_distance_transform(masks)
-            refined = refine_chosen_hypothesis(core, out, best, _pixels(masks)[:, 0], _pixels(dts)[:, 0], self.config.refine)
+            refined = refine_chosen_hypothesis(core, out, best, _pixels(masks)[:, 0], _pixels(dts)[:, 0], self.config.refine,
+                                               frames_per_clip=batch["images"].shape[1])
             return core.posed_vertices(refined, torch.zeros_like(best)[:, None])[:, 0]
 
     def render_masks(self, model, vertices: torch.Tensor, seed: int | None = None) -> torch.Tensor:
@@ -614,10 +615,11 @@ class Stage1Task(TrainTask):
 
 
 def quick_preset() -> Stage1Config:
-    """CPU minutes: Mitsuba renders 1 clip x 10 frames per step at 128 px (shading), 3 more clips per step train
-    the viewpoint hypotheses through the renderer-free proxy; the small conv encoder sees image and mask."""
+    """CPU minutes (1,000 steps: under 30 minutes on 2 cores): Mitsuba renders 1 clip x 10 frames per step at 128 px
+    (shading), 3 more clips per step train the viewpoint hypotheses through the renderer-free proxy; the small conv
+    encoder sees image and mask; predictions are refined by 100 silhouette-chamfer steps (pose, bones, clip scale)."""
     return Stage1Config(
-        trainer=TrainerConfig(steps=3000, lr=1e-3, batch_clips=4, log_every=10, image_every=200, checkpoint_every=500, eval_every=200, seed=0),
+        trainer=TrainerConfig(steps=1000, lr=1e-3, batch_clips=4, log_every=10, image_every=200, checkpoint_every=250, eval_every=250, seed=0),
         data=Stage1DataConfig(resolution=128, clip_length=10, heldout_clips=8),
         model=PerFrameModelConfig(
             encoder=EncoderConfig(kind="conv", input="image+mask", feature_dim=64, global_dim=128, conv_channels=[16, 32, 64, 128]),
@@ -629,7 +631,7 @@ def quick_preset() -> Stage1Config:
         render=Stage1RenderConfig(spp=4, spp_grad=4, silhouette_samples=4096),
         hypotheses=HypothesisConfig(mode="proxy", render_clips=1, score_target="classify"),
         losses=Stage1LossConfig(proxy=20.0),
-        refine=SilhouetteRefineConfig(steps=100),
+        refine=SilhouetteRefineConfig(steps=100, scale=True),
     )
 
 
