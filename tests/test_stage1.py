@@ -55,6 +55,7 @@ def test_presets_are_registered():
     assert quick.data.resolution == 128 and quick.data.clip_length == 10
     assert quick.hypotheses.render_clips == 1  # Mitsuba renders 1 clip x 10 frames per step; the other clips train through the proxy
     assert quick.model.encoder.kind == "conv"
+    assert quick.refine.steps > 0 and quick.refine.scale and full.refine.steps == 0  # the public code has no refinement
     assert full.data.resolution == 256 and full.model.encoder.kind == "dino_vit" and full.model.encoder.patch_size == 8
     assert isinstance(task_for(quick), Stage1Task)
     assert dataclasses.asdict(quick)["losses"]["mask_inv_dt"] == 100.0  # plain data, JSON-able
