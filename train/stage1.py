@@ -619,7 +619,7 @@ def quick_preset() -> Stage1Config:
     (shading), 3 more clips per step train the viewpoint hypotheses through the renderer-free proxy; the small conv
     encoder sees image and mask; predictions are refined by 100 silhouette-chamfer steps (pose, bones, clip scale)."""
     return Stage1Config(
-        trainer=TrainerConfig(steps=1000, lr=1e-3, batch_clips=4, log_every=10, image_every=200, checkpoint_every=250, eval_every=250, seed=0),
+        trainer=TrainerConfig(steps=1000, lr=1e-3, batch_clips=4, log_every=10, image_every=200, checkpoint_every=250, eval_every=500, seed=0),
         data=Stage1DataConfig(resolution=128, clip_length=10, heldout_clips=8),
         model=PerFrameModelConfig(
             encoder=EncoderConfig(kind="conv", input="image+mask", feature_dim=64, global_dim=128, conv_channels=[16, 32, 64, 128]),
@@ -631,7 +631,7 @@ def quick_preset() -> Stage1Config:
         render=Stage1RenderConfig(spp=4, spp_grad=4, silhouette_samples=4096),
         hypotheses=HypothesisConfig(mode="proxy", render_clips=1, score_target="classify"),
         losses=Stage1LossConfig(proxy=20.0),
-        refine=SilhouetteRefineConfig(steps=100, scale=True),
+        refine=SilhouetteRefineConfig(steps=100, targets=1024, scale=True),
     )
 
 
