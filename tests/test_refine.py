@@ -8,6 +8,7 @@ import torch
 from ponymitsuba import losses as L
 from ponymitsuba.errors import InputError
 from ponymitsuba.metrics import mask_iou
+from ponymitsuba.model.per_frame import select_hypothesis
 from ponymitsuba.model.refine import SilhouetteRefineConfig, refine_chosen_hypothesis
 from ponymitsuba.rig.rotations import axis_angle_to_matrix, constrain_articulation
 from ponymitsuba.rig.skinning import forward_kinematics
@@ -28,7 +29,7 @@ def setup():
     with torch.no_grad():
         out = model(torch.zeros(1, FRAMES, 3, RES, RES), torch.zeros(1, FRAMES, 1, RES, RES))
     chosen = out["predicted_loss"].argmin(1)
-    pick = lambda key: out[key].gather(1, chosen.view(-1, 1, *([1] * (out[key].dim() - 2))).expand(-1, 1, *out[key].shape[2:]))[:, 0]
+    pick = lambda key: select_hypothesis(out[key], chosen)
 
     # the target: the chosen pose turned 10 degrees about the vertical, moved 0.06 sideways, a front leg bent 25 degrees
     turn = axis_angle_to_matrix(torch.tensor([0.0, math.radians(10.0), 0.0]))
@@ -56,13 +57,18 @@ def test_refinement_recovers_a_known_pose(setup):
                                        SilhouetteRefineConfig(steps=150, points=2502, targets=1024))
     after = _ious(task, model, refined, torch.zeros_like(chosen), masks)
     assert max(before) < 0.8 and min(after) > 0.88, (before, after)
-    start_rotation = out["rotation"].gather(1, chosen.view(-1, 1, 1, 1).expand(-1, 1, 3, 3))[:, 0]
+    start_rotation = select_hypothesis(out["rotation"], chosen)
 
     def degrees(a, b):
         cos = ((a.transpose(-1, -2) @ b).diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
         return torch.rad2deg(torch.acos(cos.clamp(-1.0, 1.0)))
 
-    assert (degrees(refined["rotation"][:, 0], target_rotation) < degrees(start_rotation, target_rotation) - 4.0).all()
+    start_error = degrees(start_rotation, target_rotation)  # 10 degrees
+    # with the bones free, they absorb part of the turn (about 5.5 degrees left); the root alone takes it back
+    assert (degrees(refined["rotation"][:, 0], target_rotation) < start_error - 2.0).all()
+    root_only = refine_chosen_hypothesis(model, out, chosen, masks, L.exterior_distance_transform(masks),
+                                         SilhouetteRefineConfig(steps=150, points=2502, targets=1024, articulation=False))
+    assert (degrees(root_only["rotation"][:, 0], target_rotation) < start_error - 4.0).all()  # about 2.6 degrees left
     assert refined["rotation"].shape == (FRAMES, 1, 3, 3) and refined["bone_transforms"].shape[:2] == (FRAMES, 1)
     assert not any(value.requires_grad for value in refined.values())
 
@@ -71,9 +77,9 @@ def test_root_only_refinement_keeps_the_bone_angles_and_the_limits_hold(setup):
     task, model, out, chosen, masks, _ = setup
     dts = L.exterior_distance_transform(masks)
     root_only = refine_chosen_hypothesis(model, out, chosen, masks, dts, SilhouetteRefineConfig(steps=20, articulation=False))
-    start_angles = out["angles"].gather(1, chosen.view(-1, 1, 1, 1).expand(-1, 1, *out["angles"].shape[2:]))
-    assert torch.equal(root_only["angles"], start_angles)
-    limits = constrain_articulation(torch.full(start_angles.shape[2:], 1e4), max_angle_deg=model.articulation.max_angle_deg)
+    start_angles = select_hypothesis(out["angles"], chosen)
+    assert torch.equal(root_only["angles"][:, 0], start_angles)
+    limits = constrain_articulation(torch.full(start_angles.shape[1:], 1e4), max_angle_deg=model.articulation.max_angle_deg)
     wild = refine_chosen_hypothesis(model, out, chosen, masks, dts, SilhouetteRefineConfig(steps=20, lr=1.0))  # huge steps
     assert (wild["angles"].abs() <= limits + 1e-6).all()
 
@@ -83,8 +89,8 @@ def test_frames_with_an_empty_mask_keep_the_network_pose(setup):
     masks = masks.clone()
     masks[1] = 0.0
     refined = refine_chosen_hypothesis(model, out, chosen, masks, L.exterior_distance_transform(masks), SilhouetteRefineConfig(steps=10))
-    start = out["rotation"].gather(1, chosen.view(-1, 1, 1, 1).expand(-1, 1, 3, 3))
-    assert torch.allclose(refined["rotation"][1], start[1]) and not torch.allclose(refined["rotation"][0], start[0])
+    start = select_hypothesis(out["rotation"], chosen)
+    assert torch.allclose(refined["rotation"][1, 0], start[1]) and not torch.allclose(refined["rotation"][0, 0], start[0])
     assert all(torch.isfinite(value).all() for value in refined.values())
 
 
@@ -112,7 +118,7 @@ def test_evaluate_reports_the_refined_and_the_network_iou(setup):
 def test_per_clip_scale_recovers_longer_legs(setup):
     task, model, out, chosen, _, _ = setup
     stretch = torch.tensor([1.0, 1.2, 1.1])  # taller (longer legs and neck), longer body (depth can stand in for it)
-    pick = lambda key: out[key].gather(1, chosen.view(-1, 1, *([1] * (out[key].dim() - 2))).expand(-1, 1, *out[key].shape[2:]))
+    pick = lambda key: select_hypothesis(out[key], chosen)[:, None]  # [F, 1, ...]
     joints, rest = out["rest_joints"] * stretch, out["rest_vertices"] * stretch
     target = {"bone_transforms": forward_kinematics(joints[:, None], model.skeleton, pick("angles"))[..., :3, :],
               "rotation": pick("rotation"), "translation": pick("translation"), "rest_vertices": rest}

@@ -543,22 +543,31 @@ class Stage1Task(TrainTask):
         batch: "images" [N, K, 3, R, R] (and "masks" [N, K, 1, R, R]: needed by a model that takes them and by the
         refinement; "dts" [N, K, 1, R, R] is computed from the masks where absent). With `refine` and
         `refine.steps` > 0 the hypotheses are refined against the masks (`model.refine`)."""
-        from ponymitsuba.model.refine import refine_chosen_hypothesis
+        out, best = self._best_hypotheses(model, batch)
+        if refine and self.config.refine.steps > 0:
+            return self._refined_vertices(model, batch, out, best)
+        return _core(model).posed_vertices(out, best[:, None])[:, 0]
 
+    def _best_hypotheses(self, model, batch: dict) -> tuple[dict, torch.Tensor]:
+        """The forward's output (no gradient) and each frame's best-scored hypothesis [N K]."""
         core, masks = _core(model), batch.get("masks")
         if getattr(core, "uses_masks", False) and masks is None:
             raise InputError("this model takes the frames' masks as input (model.encoder.input 'image+mask')")
         with torch.no_grad():
             out = model(batch["images"], masks if getattr(core, "uses_masks", False) else None)
-            best = out["predicted_loss"].argmin(1)
-            if not (refine and self.config.refine.steps > 0):
-                return core.posed_vertices(out, best[:, None])[:, 0]
-            if masks is None:
-                raise InputError("refine.steps > 0 needs the frames' masks (set refine.steps=0 to predict without them)")
-            dts = batch["dts"] if "dts" in batch else L.exterior_distance_transform(masks)
-            refined = refine_chosen_hypothesis(core, out, best, _pixels(masks)[:, 0], _pixels(dts)[:, 0], self.config.refine,
-                                               frames_per_clip=batch["images"].shape[1])
-            return core.posed_vertices(refined, torch.zeros_like(best)[:, None])[:, 0]
+        return out, out["predicted_loss"].argmin(1)
+
+    def _refined_vertices(self, model, batch: dict, out: dict, best: torch.Tensor) -> torch.Tensor:
+        """[N K, V, 3]: the best hypotheses of `out` refined against the batch's masks (`model.refine`)."""
+        from ponymitsuba.model.refine import refine_chosen_hypothesis
+
+        core, masks = _core(model), batch.get("masks")
+        if masks is None:
+            raise InputError("refine.steps > 0 needs the frames' masks (set refine.steps=0 to predict without them)")
+        dts = batch["dts"] if "dts" in batch else L.exterior_distance_transform(masks)
+        refined = refine_chosen_hypothesis(core, out, best, _pixels(masks)[:, 0], _pixels(dts)[:, 0], self.config.refine,
+                                           frames_per_clip=batch["images"].shape[1])
+        return core.posed_vertices(refined, torch.zeros_like(best)[:, None])[:, 0]
 
     def render_masks(self, model, vertices: torch.Tensor, seed: int | None = None) -> torch.Tensor:
         """[F, V, 3] posed meshes -> [F, R, R] soft masks through Mitsuba (no gradient; the eval seed by default)."""
@@ -593,11 +602,10 @@ class Stage1Task(TrainTask):
             for index in range(len(dataset)):
                 item = dataset[index]
                 batch = {k: item[k][None] for k in ("images", "masks", "dts") if k in item}
-                predictions = {"mask_iou_network": self.predict_masks(model, batch["images"], batch.get("masks"), refine=False)}
-                if refining:
-                    predictions["mask_iou"] = self.render_masks(model, self.predict_vertices(model, batch))
-                else:
-                    predictions["mask_iou"] = predictions["mask_iou_network"]
+                out, best = self._best_hypotheses(model, batch)  # one forward for both predictions (no gradient)
+                network = self.render_masks(model, _core(model).posed_vertices(out, best[:, None])[:, 0])
+                predictions = {"mask_iou_network": network}
+                predictions["mask_iou"] = self.render_masks(model, self._refined_vertices(model, batch, out, best)) if refining else network
                 for name, predicted in predictions.items():
                     ious[name] += [mask_iou(predicted[t], item["masks"][t, 0]) for t in range(predicted.shape[0])]
         finally:

@@ -79,6 +79,7 @@ def refine_chosen_hypothesis(model, out: dict, chosen: torch.Tensor, masks: torc
     Frames with an empty mask keep the network's pose.
     """
     from ponymitsuba.model.articulation import project_to_pixels
+    from ponymitsuba.model.per_frame import select_hypothesis
     from ponymitsuba.rig.rotations import axis_angle_to_matrix, constrain_articulation
     from ponymitsuba.rig.skinning import forward_kinematics
 
@@ -92,11 +93,7 @@ def refine_chosen_hypothesis(model, out: dict, chosen: torch.Tensor, masks: torc
         raise InputError(f"refine: {frames} frames are not whole clips of {frames_per_clip}")
     clip_of_frame = torch.arange(frames) // frames_per_clip
 
-    def pick(key):  # [F, H, ...] -> [F, ...] (detached)
-        value = out[key].detach()
-        return value.gather(1, chosen.view(frames, 1, *([1] * (value.dim() - 2))).expand(-1, 1, *value.shape[2:]))[:, 0]
-
-    rotation0, translation0, angles0 = pick("rotation"), pick("translation"), pick("angles")  # [F, 3, 3], [F, 3], [F, B, 3]
+    rotation0, translation0, angles0 = (select_hypothesis(out[key].detach(), chosen) for key in ("rotation", "translation", "angles"))  # [F, 3, 3], [F, 3], [F, B, 3]
     rest0, joints0 = out["rest_vertices"].detach(), out["rest_joints"].detach()  # [F, V, 3], [F, J, 3]
     limits = constrain_articulation(torch.full(angles0.shape[1:], 1e4, dtype=angles0.dtype), max_angle_deg=model.articulation.max_angle_deg)
     count = rest0.shape[1]
