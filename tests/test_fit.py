@@ -7,6 +7,7 @@ import pytest
 from PIL import Image
 
 from ponymitsuba.dataset.video import VideoConfig, run_video
+from ponymitsuba.errors import InputError
 from ponymitsuba.mesh.io import load_mesh
 from ponymitsuba.train.fit import FitConfig, fit_clip
 
@@ -213,3 +214,28 @@ def test_smooth_choice_against_brute_force():
     # A frame whose image cannot tell (equal costs) follows its neighbours.
     values = torch.tensor([[[0.0]] * 3, [[1.0]] * 3])
     assert smooth_choice(torch.tensor([[0.0, 0.5, 0.0], [1.0, 0.5, 1.0]]), values, 0.1).tolist() == [0, 0, 0]
+
+
+def test_the_fine_stage_runs_at_its_own_learning_rate(fitted, tmp_path, monkeypatch):
+    """The search's rate random-walks a fitted pose (see `FitConfig.fine_lr`): the fine stage,
+    the last one, must run at `fine_lr` (articulation at `fine_lr * articulation_lr_scale`)."""
+    import ponymitsuba.train.fit as fit_module
+
+    root, mesh, _ = fitted
+    calls = []
+    original = fit_module._Optimiser.run
+
+    def recording(self, model, params, steps, targets, articulate, shade):
+        calls.append((steps, targets.resolution, sorted({g["lr"] for g in params})))
+        return original(self, model, params, steps, targets, articulate, shade)
+
+    monkeypatch.setattr(fit_module._Optimiser, "run", recording)
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=1, candidates=1, candidate_steps=1, pose_library=False,
+                    coarse_steps=2, fine_steps=3, bone_search=False, leg_swaps=False, tail_root_search=False, lr=0.05, fine_lr=0.004)
+    fit_clip(root / "clip", mesh, tmp_path / "lr", cfg, show_progress=False)
+    *searching, fine = calls
+    assert fine[:2] == (3, 48)
+    assert fine[2] == pytest.approx([0.004, 0.004 * cfg.articulation_lr_scale])
+    assert all(rates[0] == pytest.approx(0.05) for _, _, rates in searching)
+    with pytest.raises(InputError, match="fine_lr"):
+        fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(fine_lr=0.0), show_progress=False)

@@ -101,7 +101,12 @@ class FitConfig:
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     lr: float = 0.03
-    """Adam learning rate (radians / mesh units / raw values)."""
+    """Adam learning rate (radians / mesh units / raw values) of the search and the coarse stage."""
+    fine_lr: float = 0.01
+    """Adam learning rate of the fine stage (its articulation's too, times `articulation_lr_scale`).
+    The search's rate is a random walk there: started from the 3D oracle's pose (IoU 0.872, PCK
+    1.0 on the horse clip), 120 fine steps at 0.03 raised the loss from 0.666 to 0.688 and took
+    the fit to 0.851 / 0.893; at 0.01 the loss fell to 0.586 and the fit rose to 0.907 / 1.0."""
     articulation_lr_scale: float = 10.0
     """Learning-rate factor of the bone rotations' raw values: the constraint map scales them by
     0.1 before its tanh (it was made for network outputs), so at the base rate a leg could swing
@@ -140,8 +145,9 @@ class FitConfig:
         for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "coarse_candidates"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise InputError(f"fit: lr must be positive, got {self.lr}")
+        for name in ("lr", "fine_lr"):
+            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
+                raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
         if not 0.0 < self.max_angle_deg < 180.0:
             raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
 
@@ -503,15 +509,16 @@ class _Optimiser:
         return float(np.mean(losses[-5:])) if losses else math.inf
 
 
-def _stage_params(model, articulate: bool, shade: bool, cfg: FitConfig) -> list[dict]:
-    """Adam parameter groups of a stage."""
+def _stage_params(model, articulate: bool, shade: bool, cfg: FitConfig, lr: float | None = None) -> list[dict]:
+    """Adam parameter groups of a stage, at learning rate `lr` (default `cfg.lr`)."""
+    lr = cfg.lr if lr is None else float(lr)
     groups = [{"params": [model.root_rotation, model.root_translation]}]
     if articulate:
-        groups.append({"params": [model.articulation], "lr": cfg.lr * cfg.articulation_lr_scale})
+        groups.append({"params": [model.articulation], "lr": lr * cfg.articulation_lr_scale})
         groups.append({"params": [p for p in (model.log_scale, *model.rig.parameters()) if p.requires_grad]})
     if shade:
         groups.append({"params": [model.light_direction, model.light_raw, model.albedo_raw]})
-    return [g for g in groups if g["params"]]
+    return [{"lr": lr, **g} for g in groups if g["params"]]
 
 
 def _initial_albedo(targets: _Targets) -> torch.Tensor:
@@ -696,7 +703,7 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
         _, rank, model, moves = min(finished, key=lambda item: item[:2])
         log.update(moves)  # the searches' choices of the finalist that goes on
         log["finalist"] = rank
-        params = _stage_params(model, True, shade, cfg)
+        params = _stage_params(model, True, shade, cfg, lr=cfg.fine_lr)
         steps.run(model, params, cfg.fine_steps, fine, True, shade)
         clock.lap("fine")
     with torch.no_grad():
