@@ -17,7 +17,7 @@ def fitted(tmp_path_factory):
     root = tmp_path_factory.mktemp("fit")
     run_video(VideoConfig(gait="walk", frames=3, resolution=96, spp=4, seed=2), root / "clip")
     mesh = json.loads((root / "clip" / "ground_truth.json").read_text())["source"]["mesh"]
-    cfg = FitConfig(resolution=64, coarse_resolution=48, hypotheses=4, hypothesis_steps=15, candidates=1, candidate_steps=15, pose_library=False, coarse_steps=40, fine_steps=25)
+    cfg = FitConfig(resolution=64, coarse_resolution=48, hypotheses=4, hypothesis_steps=15, candidates=1, candidate_steps=15, pose_library=False, coarse_steps=40, fine_steps=25, polish_steps=10)
     metrics = fit_clip(root / "clip", mesh, root / "out", cfg, show_progress=False)
     return root, mesh, metrics
 
@@ -47,7 +47,8 @@ def test_poses_project_the_written_meshes_onto_the_full_frame_masks(fitted):
     metrics = json.loads((root / "out" / "metrics.json").read_text())
     assert len(metrics["mask_iou_per_frame"]) == 3
     phases = metrics["search"]["seconds"]  # where the time went
-    assert {"headings", "candidates", "coarse", "fine", "bone_search"} <= phases.keys()
+    assert {"headings", "candidates", "coarse", "fine", "bone_search", "polish"} <= phases.keys()
+    assert len(metrics["search"]["bone_search"]) == 3  # halfway and at the end of the coarse stage, after the fine stage
     assert 0 < sum(phases.values()) <= metrics["seconds"] + 0.05 * len(phases)
     assert len(list((root / "out" / "overlays").glob("*.png"))) == 3
 
@@ -217,8 +218,8 @@ def test_smooth_choice_against_brute_force():
 
 
 def test_the_fine_stage_runs_at_its_own_learning_rate(fitted, tmp_path, monkeypatch):
-    """The search's rate random-walks a fitted pose (see `FitConfig.fine_lr`): the fine stage,
-    the last one, must run at `fine_lr` (articulation at `fine_lr * articulation_lr_scale`)."""
+    """The search's rate random-walks a fitted pose (see `FitConfig.fine_lr`): the fine stage and
+    the polish after it must run at `fine_lr` (articulation at `fine_lr * articulation_lr_scale`)."""
     import ponymitsuba.train.fit as fit_module
 
     root, mesh, _ = fitted
@@ -231,11 +232,12 @@ def test_the_fine_stage_runs_at_its_own_learning_rate(fitted, tmp_path, monkeypa
 
     monkeypatch.setattr(fit_module._Optimiser, "run", recording)
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=1, candidates=1, candidate_steps=1, pose_library=False,
-                    coarse_steps=2, fine_steps=3, bone_search=False, leg_swaps=False, tail_root_search=False, lr=0.05, fine_lr=0.004)
-    fit_clip(root / "clip", mesh, tmp_path / "lr", cfg, show_progress=False)
-    *searching, fine = calls
-    assert fine[:2] == (3, 48)
-    assert fine[2] == pytest.approx([0.004, 0.004 * cfg.articulation_lr_scale])
+                    coarse_steps=2, fine_steps=3, polish_steps=2, bone_search=False, leg_swaps=False, tail_root_search=False, lr=0.05, fine_lr=0.004)
+    log = fit_clip(root / "clip", mesh, tmp_path / "lr", cfg, show_progress=False)["search"]
+    *searching, fine, polish = calls
+    assert (fine[:2], polish[:2]) == ((3, 48), (2, 48))
+    assert fine[2] == polish[2] == pytest.approx([0.004, 0.004 * cfg.articulation_lr_scale])
+    assert {"fine", "polish"} <= log["seconds"].keys()
     assert all(rates[0] == pytest.approx(0.05) for _, _, rates in searching)
     with pytest.raises(InputError, match="fine_lr"):
         fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(fine_lr=0.0), show_progress=False)

@@ -20,7 +20,9 @@ Schedule, and why:
    with the legs' sides swapped, so the masks alone can barely tell them
    apart). Each gets a short articulated fit with shading; the lowest loss
    wins (perspective, occlusion order and shading separate the twins);
-3. the winner's coarse fit, then the fine fit at full resolution.
+3. the winner's coarse fit (with the discrete searches halfway and at its end), then the fine
+   fit at full resolution and a lower learning rate (`fine_lr`);
+4. optionally, a last bone search from the fine fit's settled pose and a polish (`polish_steps`).
 
 Writes under --out: poses.json (per frame: root pose, bone rotations, and a
 3x4 `projection` from the posed mesh's homogeneous coordinates to
@@ -100,6 +102,12 @@ class FitConfig:
     (Searching again at the end of the coarse stage moved nothing in its one measured run.)"""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
+    polish_steps: int = 0
+    """After the fine stage, search the bone groups once more at the fine size (when `bone_search`
+    is on) and polish the fit with this many steps at `fine_lr` (0: neither). Off by default: on
+    one horse run's final pose it helped (IoU 0.871 -> 0.892, PCK 0.837 -> 0.899), on another it
+    changed nothing, and two full runs with 40 steps (0.843 / 0.798, 0.827 / 0.730) did no better
+    than runs without it, for about 55 s more."""
     lr: float = 0.03
     """Adam learning rate (radians / mesh units / raw values) of the search and the coarse stage."""
     fine_lr: float = 0.01
@@ -142,7 +150,7 @@ class FitConfig:
         for name in ("resolution", "coarse_resolution", "hypotheses"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "coarse_candidates"):
+        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
         for name in ("lr", "fine_lr"):
@@ -633,7 +641,7 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
     keep = max(1, min(cfg.candidates, cfg.hypotheses)) if cfg.candidates > 0 else 1
     twins = 2 if cfg.candidates > 0 else 1
     finalist_count = min(max(1, cfg.coarse_candidates), keep * twins)
-    total = cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + cfg.fine_steps
+    total = cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + cfg.fine_steps + cfg.polish_steps
     started = time.perf_counter()
 
     def new_model(root_rotation: torch.Tensor, root_translation: torch.Tensor) -> _ClipModel:
@@ -706,6 +714,12 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
         params = _stage_params(model, True, shade, cfg, lr=cfg.fine_lr)
         steps.run(model, params, cfg.fine_steps, fine, True, shade)
         clock.lap("fine")
+        if cfg.polish_steps > 0:
+            if cfg.bone_search:
+                log["bone_search"].append(_search_bones(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 19))
+                searched("bone_search")
+            steps.run(model, _stage_params(model, True, shade, cfg, lr=cfg.fine_lr), cfg.polish_steps, fine, True, shade)
+            clock.lap("polish")
     with torch.no_grad():
         _, image = _loss(model, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003)
     seconds = time.perf_counter() - started
