@@ -112,9 +112,10 @@ class FitConfig:
     """Adam learning rate (radians / mesh units / raw values) of the search and the coarse stage."""
     fine_lr: float = 0.01
     """Adam learning rate of the fine stage (its articulation's too, times `articulation_lr_scale`).
-    The search's rate is a random walk there: started from the 3D oracle's pose (IoU 0.872, PCK
-    1.0 on the horse clip), 120 fine steps at 0.03 raised the loss from 0.666 to 0.688 and took
-    the fit to 0.851 / 0.893; at 0.01 the loss fell to 0.586 and the fit rose to 0.907 / 1.0."""
+    The search's rate is a random walk there: started from the 3D oracle's pose and rig (IoU
+    0.872, PCK 1.0 on the horse clip; the rig held), 120 fine steps at 0.03 raised the loss from
+    0.666 to 0.688 and took the fit to 0.851 / 0.893; at 0.01 the loss fell to 0.586 and the fit
+    rose to 0.907 / 1.0 (at 0.03 with the articulation at x1: 0.905 / 1.0)."""
     articulation_lr_scale: float = 10.0
     """Learning-rate factor of the bone rotations' raw values: the constraint map scales them by
     0.1 before its tanh (it was made for network outputs), so at the base rate a leg could swing
