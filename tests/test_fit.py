@@ -241,3 +241,89 @@ def test_the_fine_stage_runs_at_its_own_learning_rate(fitted, tmp_path, monkeypa
     assert all(rates[0] == pytest.approx(0.05) for _, _, rates in searching)
     with pytest.raises(InputError, match="fine_lr"):
         fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(fine_lr=0.0), show_progress=False)
+
+
+def _ground_truth_start(clip, resolution: int):
+    """A fit model posed exactly as a `render video` gait clip, in the fit's crop camera.
+
+    The clip's own instance and rig pose it with its ground-truth angles; its vertices go
+    through the clip's camera to full-frame pixels, into the crop, and back out along the fit
+    camera's rays at their own depth (a linear map of camera space), and each frame's root pose
+    is fitted to them by least squares. Returns the model, the fit's inputs and those vertices."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    import ponymitsuba.train.fit as fit_module
+    from ponymitsuba.data.clips import ClipDataConfig, load_sequence
+    from ponymitsuba.scenes.camera import Camera
+
+    truth = json.loads((clip / "ground_truth.json").read_text())
+    cfg = FitConfig(resolution=resolution)
+    instance, _ = fit_module._prepare(truth["source"]["mesh"], cfg)
+    sequence = load_sequence(clip, ClipDataConfig(resolution=resolution))
+    frames = [sequence.frame(i) for i in range(len(sequence))]
+    fov = fit_module.crop_fov(cfg.frame_fov_deg, frames)
+    crop = Camera(width=resolution, height=resolution, fov_deg=fov)
+    rest = instance.rest_vertices
+    model = fit_module._ClipModel(instance, len(frames), True, False, cfg.max_angle_deg)
+    with torch.no_grad():
+        model.articulation.copy_(model.to_raw(torch.tensor(truth["bone_rotations_euler_xyz"], dtype=torch.float32)))
+        for t, root in enumerate(truth["root_pose"]):
+            model.root_rotation[t] = torch.tensor(root["axis_angle"])
+            model.root_translation[t] = torch.tensor(root["translation"])
+        world = model.vertices(rest).double().numpy()  # [T, V, 3] in the clip's world
+    K, targets = np.array(truth["camera"]["K"]), []
+    camera_to_world = np.linalg.inv(crop.world_to_camera)
+    for t, frame in enumerate(frames):
+        w2c = np.array(truth["camera"]["world_to_camera_opencv"][t])
+        in_camera = world[t] @ w2c[:3, :3].T + w2c[:3, 3]
+        uv = in_camera @ K.T
+        uv = (uv[:, :2] / uv[:, 2:] - frame.crop_box[:2]) * resolution / frame.crop_box[2]
+        rays = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(crop.intrinsics).T
+        targets.append((rays * in_camera[:, 2:]) @ camera_to_world[:3, :3].T + camera_to_world[:3, 3])
+    targets = torch.tensor(np.stack(targets), dtype=torch.float32)
+    with torch.no_grad():
+        model.root_rotation.zero_()
+        model.root_translation.zero_()
+        posed = model.vertices(rest).numpy()
+        for t in range(len(frames)):
+            rotation, _ = Rotation.align_vectors(targets[t].numpy() - targets[t].numpy().mean(0), posed[t] - posed[t].mean(0))
+            model.root_rotation[t] = torch.tensor(rotation.as_rotvec(), dtype=torch.float32)
+        model.root_translation.copy_(targets.mean(1) - model.vertices(rest).mean(1))
+    return model, cfg, fit_module._targets(frames, resolution), fov, targets
+
+
+def test_the_fine_stage_keeps_a_right_pose_where_the_search_rate_walks_away(tmp_path):
+    """Started from a clip's exact pose, the fine stage at `fine_lr` stays near it and the
+    search's rate (`lr`, the articulation at x10) walks away: measured 0.060 against 0.308 mean
+    vertex error (rest units, longest side 2; 0.004 at the start) after 60 steps at 64 px."""
+    import copy
+
+    import torch
+
+    import ponymitsuba.train.fit as fit_module
+    from ponymitsuba.dataset.jobs import progress_bar
+    from ponymitsuba.scenes.camera import Camera
+
+    run_video(VideoConfig(gait="trot", frames=3, resolution=96, spp=4, seed=2), tmp_path / "clip")
+    model, cfg, targets, fov, truth_vertices = _ground_truth_start(tmp_path / "clip", 64)
+    rest, faces = model.instance.rest_vertices, torch.as_tensor(model.instance.mesh.faces)
+    w2c = torch.tensor(Camera(width=64, height=64).world_to_camera, dtype=torch.float32)
+
+    def error(m) -> float:
+        with torch.no_grad():
+            return float((m.vertices(rest) - truth_vertices).norm(dim=-1).mean())
+
+    assert error(model) < 0.02  # the start is the clip's pose
+    with progress_bar(1, "fit", disable=True) as bar:
+        steps = fit_module._Optimiser(rest, faces, w2c, fov, cfg, bar)
+        with torch.no_grad():
+            model.albedo_raw.copy_(fit_module._initial_albedo(targets))
+        steps.run(model, [{"params": [model.light_direction, model.light_raw, model.albedo_raw]}], 20, targets, True, True)
+        errors = {}
+        for name, lr in (("fine", cfg.fine_lr), ("search", cfg.lr)):
+            walked = copy.deepcopy(model)
+            steps.run(walked, fit_module._stage_params(walked, True, True, cfg, lr=lr), 60, targets, True, True)
+            errors[name] = error(walked)
+    print("mean vertex error after 60 steps:", errors)
+    assert errors["fine"] < 0.12 and errors["search"] > 2.0 * errors["fine"], errors
