@@ -71,5 +71,5 @@ def test_fit_from_masks_and_shading(gallop):
     print(f"\nfit: mask IoU {scores['mask_iou']:.3f}, PCK@0.1 {scores['pck@0.1']:.3f}, {seconds:.0f} s")
     assert len(list((root / "fit" / "overlays").glob("*.png"))) == 10 and (root / "fit" / "overlays.mp4").stat().st_size > 0
     print(f"issue 5 acceptance (IoU and PCK >= 0.85, < 600 s): {'met' if scores['mask_iou'] >= 0.85 and scores['pck@0.1'] >= 0.85 and seconds < 600 else 'not met'}")
-    assert scores["mask_iou"] > 0.80 and scores["pck@0.1"] > 0.60  # measured 0.819-0.861 and 0.640-0.933 (3 runs); README clip since fine_lr: 0.844-0.871, 0.809-0.899
+    assert scores["mask_iou"] > 0.80 and scores["pck@0.1"] > 0.60  # measured 0.819-0.861 and 0.640-0.933 (3 runs); README clip since fine_lr: 0.844-0.871, 0.809-0.899; this clip 0.866, 0.888
     assert seconds < 600.0
