@@ -278,7 +278,7 @@ def _ground_truth_start(clip, resolution: int):
         w2c = np.array(truth["camera"]["world_to_camera_opencv"][t])
         in_camera = world[t] @ w2c[:3, :3].T + w2c[:3, 3]
         uv = in_camera @ K.T
-        uv = (uv[:, :2] / uv[:, 2:] - frame.crop_box[:2]) * resolution / frame.crop_box[2]
+        uv = frame.to_crop(uv[:, :2] / uv[:, 2:])
         rays = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(crop.intrinsics).T
         targets.append((rays * in_camera[:, 2:]) @ camera_to_world[:3, :3].T + camera_to_world[:3, 3])
     targets = torch.tensor(np.stack(targets), dtype=torch.float32)
@@ -295,8 +295,9 @@ def _ground_truth_start(clip, resolution: int):
 
 def test_the_fine_stage_keeps_a_right_pose_where_the_search_rate_walks_away(tmp_path):
     """Started from a clip's exact pose, the fine stage at `fine_lr` stays near it and the
-    search's rate (`lr`, the articulation at x10) walks away: measured 0.060 against 0.308 mean
-    vertex error (rest units, longest side 2; 0.004 at the start) after 60 steps at 64 px."""
+    search's rate (`lr`, the articulation at x10) walks away: measured 0.060-0.061 against
+    0.205-0.308 mean vertex error (rest units, longest side 2; 0.004 at the start) after 60
+    steps at 64 px (three runs)."""
     import copy
 
     import torch

@@ -719,7 +719,7 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
             if cfg.bone_search:
                 log["bone_search"].append(_search_bones(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 19))
                 searched("bone_search")
-            steps.run(model, _stage_params(model, True, shade, cfg, lr=cfg.fine_lr), cfg.polish_steps, fine, True, shade)
+            steps.run(model, params, cfg.polish_steps, fine, True, shade)  # the fine stage's groups (each run starts a new Adam)
             clock.lap("polish")
     with torch.no_grad():
         _, image = _loss(model, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003)
