@@ -108,6 +108,13 @@ def render_primal(scene, camera: Pinhole, shading: bool, lights: FrameLights | N
         return mi.TensorXf(image, shape=(frames, camera.height, camera.width, 4))
 
 
+def _opaque_floats(values: list[float]) -> mi.Float:
+    """Python floats as one evaluated array (a one-element list would otherwise become a literal)."""
+    array = mi.Float(values)
+    dr.make_opaque(array)
+    return array
+
+
 def _silhouette_term(scene, camera: Pinhole, shading: bool, lights, grad: mi.Float, samples: int, seed) -> mi.Float:
     """Sum over all frames' silhouette samples of d(image)/d(params) . grad, attached to the parameters.
 
@@ -130,14 +137,16 @@ def _silhouette_term(scene, camera: Pinhole, shading: bool, lights, grad: mi.Flo
         distribution = mi.DiscreteDistribution(dr.concat(weight_lists) if frames > 1 else weight_lists[0])
         all_edges = dr.concat(edge_lists) if frames > 1 else edge_lists[0]
         starts = [sum(totals[:b]) for b in range(frames)]
+        # The sums change at every step: as opaque variables, not kernel constants (new kernels each step).
+        grand_total = dr.opaque(mi.Float, sum(totals))
 
         lane = dr.arange(mi.UInt32, frames * samples)
         frame = lane // samples
         rng = _rng(frames * samples, seed + 2 * frame, lane % samples + 0x5117)
-        start = dr.gather(mi.Float, mi.Float(starts), frame)
-        total = dr.gather(mi.Float, mi.Float(totals), frame)
-        chosen, global_pmf = distribution.sample_pmf((start + rng.next_float32() * total) / sum(totals))
-        pmf = global_pmf * (sum(totals) / dr.maximum(total, 1e-30))  # within frame b's distribution
+        start = dr.gather(mi.Float, _opaque_floats(starts), frame)
+        total = dr.gather(mi.Float, _opaque_floats(totals), frame)
+        chosen, global_pmf = distribution.sample_pmf((start + rng.next_float32() * total) / grand_total)
+        pmf = global_pmf * (grand_total / dr.maximum(total, 1e-30))  # within frame b's distribution
         edge = dr.gather(mi.UInt32, all_edges, chosen)
         centre = dr.gather(mi.Point3f, mi.Point3f(*scene.offsets_jit), frame)
         shape = dr.gather(mi.ShapePtr, mi.ShapePtr(scene.shapes), frame)

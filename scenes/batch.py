@@ -59,10 +59,19 @@ class BatchScene:
 
     @staticmethod
     def spacing(vertices_cam: np.ndarray, half_diagonal_fov: float) -> float:
-        """Copy spacing such that no frame's frustum reaches a neighbour's copy."""
+        """Copy spacing such that no frame's frustum reaches a neighbour's copy.
+
+        Rounded up to a power of two: the offsets (the cameras' positions)
+        enter the silhouette kernels as constants, so a spacing that followed
+        the mesh's extent at every step compiled new kernels at every step
+        (about three quarters of a 64 px step's time). A power of two changes
+        only when the extent crosses one, and stays a pure function of the
+        input, so reruns stay byte-identical.
+        """
         depth = max(float(vertices_cam[..., 2].max()), 1e-3)
         lateral = float(np.abs(vertices_cam[..., :2]).max())
-        return 2.0 * (depth * math.tan(half_diagonal_fov) + lateral) + 1.0
+        needed = 2.0 * (depth * math.tan(half_diagonal_fov) + lateral) + 1.0
+        return float(2.0 ** math.ceil(math.log2(needed)))
 
     def set_frames(self, vertices_cam: np.ndarray, albedo: np.ndarray | None, half_diagonal_fov: float, normals: np.ndarray | None = None) -> dict:
         """Write B frames (camera-space vertices (B, V, 3)); returns the grad-tracking variables written.
