@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from ponymitsuba.integrators.base import silhouette_foreground
 from ponymitsuba.integrators.shading import lambertian
@@ -134,8 +135,10 @@ def _silhouette_term(scene, camera: Pinhole, shading: bool, lights, grad: mi.Flo
             totals.append(float(dr.sum(weights)[0]) if dr.width(weights) else 0.0)
         if sum(totals) <= 0.0:
             return mi.Float(0.0)
-        distribution = mi.DiscreteDistribution(dr.concat(weight_lists) if frames > 1 else weight_lists[0])
-        all_edges = dr.concat(edge_lists) if frames > 1 else edge_lists[0]
+        # Joined on the host: dr.concat bakes each part's offset into its kernel, and the parts'
+        # lengths (the silhouettes' edge counts) change at every step.
+        distribution = mi.DiscreteDistribution(mi.Float(np.concatenate([np.asarray(w, dtype=np.float32) for w in weight_lists])))
+        all_edges = mi.UInt32(np.concatenate([np.asarray(e, dtype=np.uint32) for e in edge_lists]))
         starts = [sum(totals[:b]) for b in range(frames)]
         # The sums change at every step: as opaque variables, not kernel constants (new kernels each step).
         grand_total = dr.opaque(mi.Float, sum(totals))
