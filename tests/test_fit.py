@@ -63,6 +63,32 @@ def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fi
     assert log["finalist"] == int(np.argmin(losses))
 
 
+def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypatch):
+    import ponymitsuba.train.fit as fit_module
+
+    root, mesh, _ = fitted
+    runs = []
+    fit_once = fit_module._fit_once
+
+    def recording(problem, cfg, bar):
+        model, log = fit_once(problem, cfg, bar)
+        runs.append((cfg.seed, model.root_rotation.detach().clone()))
+        return model, log
+
+    monkeypatch.setattr(fit_module, "_fit_once", recording)
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
+                    coarse_steps=4, fine_steps=2, bone_search=False, leg_swaps=False, tail_root_search=False, restarts=3, seed=5)
+    log = fit_clip(root / "clip", mesh, tmp_path / "restarts", cfg, show_progress=False)["search"]
+    assert [r["seed"] for r in log["restarts"]] == [5, 6, 7] == [seed for seed, _ in runs]
+    chosen = int(np.argmin([r["loss"] for r in log["restarts"]]))
+    assert log["restart"] == chosen
+    written = json.loads((tmp_path / "restarts" / "poses.json").read_text())
+    assert written["config"]["seed"] == 5 and written["config"]["restarts"] == 3  # the user's config
+    np.testing.assert_allclose([f["root_pose"]["axis_angle"] for f in written["frames"]], runs[chosen][1].numpy(), atol=1e-6)
+    with pytest.raises(InputError, match="restarts"):
+        fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(restarts=0), show_progress=False)
+
+
 def test_mirrored_legs_pose_the_mirror_image():
     """Exchanging and mirroring the legs' rotations poses the mirror image (x -> -x) of a symmetric animal."""
     import torch

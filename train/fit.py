@@ -39,7 +39,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -144,11 +144,14 @@ class FitConfig:
     """Fit the first N frames of the clip (None: all)."""
     seed: int = 0
     """Seed of the renderer's samples."""
+    restarts: int = 1
+    """Independent runs of the whole schedule (run r with seed `seed + r`); the one with the lowest
+    image loss, every run scored by the same render at the fine size, is written."""
     video_fps: float = 10.0
     """Frame rate of overlays.mp4."""
 
     def validate(self) -> None:
-        for name in ("resolution", "coarse_resolution", "hypotheses"):
+        for name in ("resolution", "coarse_resolution", "hypotheses", "restarts"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
         for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates"):
@@ -614,36 +617,48 @@ def _prepare(mesh: str, cfg: FitConfig):
     return instance, proportions
 
 
-def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None = None, show_progress: bool = True) -> dict:
-    """Fit the clip in `data` with the instance `mesh` (a path or 'builtin[:SEED]'); returns the metrics."""
-    from ponymitsuba.data.clips import ClipDataConfig, load_sequence
-    from ponymitsuba.dataset.jobs import progress_bar
-    from ponymitsuba.render import release_scenes
-    from ponymitsuba.scenes.camera import Camera
-
-    cfg = cfg or FitConfig()
-    cfg.validate()
-    torch.manual_seed(cfg.seed)
-    out = Path(out)
-    sequence = load_sequence(data, ClipDataConfig(resolution=cfg.resolution))
-    indices = list(range(len(sequence)))[: cfg.frames]
-    if not indices:
-        raise InputError("no frames to fit", data)
-    frames = [sequence.frame(i) for i in indices]
-    instance, proportions = _prepare(mesh, cfg)
-    rest = instance.rest_vertices
-    faces = torch.as_tensor(instance.mesh.faces)
-    fov = crop_fov(cfg.frame_fov_deg, frames)
-    world_to_camera = Camera(width=cfg.resolution, height=cfg.resolution).world_to_camera  # the same at every size
-    w2c = torch.tensor(world_to_camera, dtype=torch.float32)
-    fine = _targets(frames, cfg.resolution)
-    coarse = _targets(frames, cfg.coarse_resolution)
-    shade = cfg.rgb_weight > 0
+def _search_widths(cfg: FitConfig) -> tuple[int, int, int]:
+    """(headings kept, starts per heading, finalists) of the schedule."""
     keep = max(1, min(cfg.candidates, cfg.hypotheses)) if cfg.candidates > 0 else 1
     twins = 2 if cfg.candidates > 0 else 1
-    finalist_count = min(max(1, cfg.coarse_candidates), keep * twins)
-    total = cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + cfg.fine_steps + cfg.polish_steps
-    started = time.perf_counter()
+    return keep, twins, min(max(1, cfg.coarse_candidates), keep * twins)
+
+
+def _run_length(cfg: FitConfig) -> int:
+    """Adam steps of one run of the schedule (the progress bar's unit)."""
+    keep, twins, finalist_count = _search_widths(cfg)
+    return cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + cfg.fine_steps + cfg.polish_steps
+
+
+@dataclass
+class _Problem:
+    """What every run of the schedule on one clip shares."""
+
+    instance: object
+    proportions: bool
+    rest: torch.Tensor  # [V, 3]
+    faces: torch.Tensor  # [F, 3]
+    world_to_camera: np.ndarray  # [4, 4]
+    fov: float
+    fine: _Targets
+    coarse: _Targets
+
+    @property
+    def frames(self) -> int:
+        return int(self.fine.masks.shape[0])
+
+
+def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]:
+    """One run of the schedule (module docstring) with `cfg.seed`; returns the fitted model and its log."""
+    from ponymitsuba.render import release_scenes
+
+    instance, proportions, rest, faces, fov = problem.instance, problem.proportions, problem.rest, problem.faces, problem.fov
+    fine, coarse, world_to_camera = problem.fine, problem.coarse, problem.world_to_camera
+    w2c = torch.tensor(world_to_camera, dtype=torch.float32)
+    indices = range(problem.frames)
+    shade = cfg.rgb_weight > 0
+    keep, _, finalist_count = _search_widths(cfg)
+    torch.manual_seed(cfg.seed)
 
     def new_model(root_rotation: torch.Tensor, root_translation: torch.Tensor) -> _ClipModel:
         model = _ClipModel(instance, len(indices), cfg.refine_rig, proportions, cfg.max_angle_deg)
@@ -660,67 +675,105 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
         release_scenes(len(indices))  # the search's large batch scenes would slow every later step
         clock.lap(phase)
 
-    with progress_bar(total, "fit", disable=not show_progress, unit="step") as bar:
-        steps = _Optimiser(rest, faces, w2c, fov, cfg, bar)
-        headings = []
-        for h in range(cfg.hypotheses):
-            yaw = torch.zeros(len(indices), 3)
-            yaw[:, 1] = 2.0 * math.pi * h / cfg.hypotheses
-            model = new_model(yaw, torch.zeros(len(indices), 3))
-            loss = steps.run(model, _stage_params(model, False, False, cfg), cfg.hypothesis_steps, coarse, False, False)
-            headings.append((loss, h, model))
-            log["headings"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "loss": loss})
-        clock.lap("headings")
-        headings.sort(key=lambda item: item[0])
-        model = headings[0][2]
-        finalists = [model]
-        if cfg.candidates > 0:
-            tried = []
-            for _, h, heading in headings[:keep]:
-                for flipped in (False, True):
-                    root = _depth_flipped_root(heading.root_rotation, world_to_camera) if flipped else heading.root_rotation.detach()
-                    candidate = new_model(root, heading.root_translation.detach())
-                    if cfg.pose_library:
-                        log["library_poses"].append(_adopt_library_poses(candidate, rest, faces, w2c, fov, coarse, cfg, shade, cfg.seed * 100003 + 5))
-                        searched("pose_library")
-                    loss = steps.run(candidate, _stage_params(candidate, True, shade, cfg), cfg.candidate_steps, coarse, True, shade)
-                    clock.lap("candidates")
-                    log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "loss": loss})
-                    tried.append((loss, len(tried), candidate))
-            finalists = [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
-        finished = []
-        for rank, candidate in enumerate(finalists):
-            moves = {"tail_root": [], "bone_search": [], "leg_swaps": []}
-            params = _stage_params(candidate, True, shade, cfg)
-            half = cfg.coarse_steps // 2
-            for stage_steps in (half, cfg.coarse_steps - half):
-                steps.run(candidate, params, stage_steps, coarse, True, shade)
-                clock.lap("coarse")
-                if cfg.tail_root_search and not moves["tail_root"]:
-                    moves["tail_root"].append(_search_tail_root(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 13))
-                    searched("tail_root_search")
-                if cfg.bone_search:
-                    moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
-                    searched("bone_search")
-                if cfg.leg_swaps:
-                    moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
-                    searched("leg_swaps")
-            with torch.no_grad():  # every finalist scored by the same render (seed) at the fine size
-                loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 17)[0])
-            finished.append((loss, rank, candidate, moves))
-            log["finalists"].append({"candidate_rank": rank, "loss": loss})
-        _, rank, model, moves = min(finished, key=lambda item: item[:2])
-        log.update(moves)  # the searches' choices of the finalist that goes on
-        log["finalist"] = rank
-        params = _stage_params(model, True, shade, cfg, lr=cfg.fine_lr)
-        steps.run(model, params, cfg.fine_steps, fine, True, shade)
-        clock.lap("fine")
-        if cfg.polish_steps > 0:
+    steps = _Optimiser(rest, faces, w2c, fov, cfg, bar)
+    headings = []
+    for h in range(cfg.hypotheses):
+        yaw = torch.zeros(len(indices), 3)
+        yaw[:, 1] = 2.0 * math.pi * h / cfg.hypotheses
+        model = new_model(yaw, torch.zeros(len(indices), 3))
+        loss = steps.run(model, _stage_params(model, False, False, cfg), cfg.hypothesis_steps, coarse, False, False)
+        headings.append((loss, h, model))
+        log["headings"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "loss": loss})
+    clock.lap("headings")
+    headings.sort(key=lambda item: item[0])
+    model = headings[0][2]
+    finalists = [model]
+    if cfg.candidates > 0:
+        tried = []
+        for _, h, heading in headings[:keep]:
+            for flipped in (False, True):
+                root = _depth_flipped_root(heading.root_rotation, world_to_camera) if flipped else heading.root_rotation.detach()
+                candidate = new_model(root, heading.root_translation.detach())
+                if cfg.pose_library:
+                    log["library_poses"].append(_adopt_library_poses(candidate, rest, faces, w2c, fov, coarse, cfg, shade, cfg.seed * 100003 + 5))
+                    searched("pose_library")
+                loss = steps.run(candidate, _stage_params(candidate, True, shade, cfg), cfg.candidate_steps, coarse, True, shade)
+                clock.lap("candidates")
+                log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "loss": loss})
+                tried.append((loss, len(tried), candidate))
+        finalists = [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
+    finished = []
+    for rank, candidate in enumerate(finalists):
+        moves = {"tail_root": [], "bone_search": [], "leg_swaps": []}
+        params = _stage_params(candidate, True, shade, cfg)
+        half = cfg.coarse_steps // 2
+        for stage_steps in (half, cfg.coarse_steps - half):
+            steps.run(candidate, params, stage_steps, coarse, True, shade)
+            clock.lap("coarse")
+            if cfg.tail_root_search and not moves["tail_root"]:
+                moves["tail_root"].append(_search_tail_root(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 13))
+                searched("tail_root_search")
             if cfg.bone_search:
-                log["bone_search"].append(_search_bones(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 19))
+                moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
                 searched("bone_search")
-            steps.run(model, params, cfg.polish_steps, fine, True, shade)  # the fine stage's groups (each run starts a new Adam)
-            clock.lap("polish")
+            if cfg.leg_swaps:
+                moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
+                searched("leg_swaps")
+        with torch.no_grad():  # every finalist scored by the same render (seed) at the fine size
+            loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 17)[0])
+        finished.append((loss, rank, candidate, moves))
+        log["finalists"].append({"candidate_rank": rank, "loss": loss})
+    _, rank, model, moves = min(finished, key=lambda item: item[:2])
+    log.update(moves)  # the searches' choices of the finalist that goes on
+    log["finalist"] = rank
+    params = _stage_params(model, True, shade, cfg, lr=cfg.fine_lr)
+    steps.run(model, params, cfg.fine_steps, fine, True, shade)
+    clock.lap("fine")
+    if cfg.polish_steps > 0:
+        if cfg.bone_search:
+            log["bone_search"].append(_search_bones(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 19))
+            searched("bone_search")
+        steps.run(model, params, cfg.polish_steps, fine, True, shade)  # the fine stage's groups (each run starts a new Adam)
+        clock.lap("polish")
+    return model, log
+
+
+def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None = None, show_progress: bool = True) -> dict:
+    """Fit the clip in `data` with the instance `mesh` (a path or 'builtin[:SEED]'); returns the metrics."""
+    from ponymitsuba.data.clips import ClipDataConfig, load_sequence
+    from ponymitsuba.dataset.jobs import progress_bar
+    from ponymitsuba.scenes.camera import Camera
+
+    cfg = cfg or FitConfig()
+    cfg.validate()
+    out = Path(out)
+    sequence = load_sequence(data, ClipDataConfig(resolution=cfg.resolution))
+    indices = list(range(len(sequence)))[: cfg.frames]
+    if not indices:
+        raise InputError("no frames to fit", data)
+    frames = [sequence.frame(i) for i in indices]
+    instance, proportions = _prepare(mesh, cfg)
+    rest = instance.rest_vertices
+    faces = torch.as_tensor(instance.mesh.faces)
+    fov = crop_fov(cfg.frame_fov_deg, frames)
+    world_to_camera = Camera(width=cfg.resolution, height=cfg.resolution).world_to_camera  # the same at every size
+    w2c = torch.tensor(world_to_camera, dtype=torch.float32)
+    fine = _targets(frames, cfg.resolution)
+    coarse = _targets(frames, cfg.coarse_resolution)
+    shade = cfg.rgb_weight > 0
+    problem = _Problem(instance, proportions, rest, faces, world_to_camera, fov, fine, coarse)
+    started = time.perf_counter()
+    runs, log_restarts = [], []
+    with progress_bar(_run_length(cfg) * cfg.restarts, "fit", disable=not show_progress, unit="step") as bar:
+        for restart in range(cfg.restarts):
+            run_started = time.perf_counter()
+            candidate, run_log = _fit_once(problem, replace(cfg, seed=cfg.seed + restart), bar)
+            with torch.no_grad():  # every run scored by the same render (seed) at the fine size
+                loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 23)[0])
+            runs.append((loss, restart, candidate, run_log))
+            log_restarts.append({"seed": cfg.seed + restart, "loss": loss, "seconds": round(time.perf_counter() - run_started, 2)})
+    _, chosen, model, log = min(runs, key=lambda item: item[:2])
+    log["restarts"], log["restart"] = log_restarts, chosen
     with torch.no_grad():
         _, image = _loss(model, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003)
     seconds = time.perf_counter() - started
