@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from ponymitsuba.dataset.video import VideoConfig, run_video
@@ -61,6 +62,34 @@ def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fi
     assert [f["candidate_rank"] for f in log["finalists"]] == [0, 1]  # the best two candidates, in order
     losses = [f["loss"] for f in log["finalists"]]
     assert log["finalist"] == int(np.argmin(losses))
+
+
+def test_coarse_tries_start_from_one_candidate_and_the_lowest_loss_goes_on(fitted, tmp_path, monkeypatch):
+    import ponymitsuba.train.fit as fit_module
+
+    root, mesh, _ = fitted
+    starts = {}  # model -> its pose when its coarse stage began
+    run = fit_module._Optimiser.run
+
+    def recording(self, model, params, steps, *args):
+        if steps == 3 and id(model) not in starts:  # the first half of a coarse stage (6 steps)
+            starts[id(model)] = (model.root_rotation.detach().clone(), model.articulation.detach().clone())
+        return run(self, model, params, steps, *args)
+
+    monkeypatch.setattr(fit_module._Optimiser, "run", recording)
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
+                    coarse_steps=6, fine_steps=1, coarse_tries=3, bone_search=False, leg_swaps=False, tail_root_search=False)
+    log = fit_clip(root / "clip", mesh, tmp_path / "tries", cfg, show_progress=False)["search"]
+    assert [(f["candidate_rank"], f["try"]) for f in log["finalists"]] == [(0, 0), (0, 1), (0, 2)]
+    losses = [f["loss"] for f in log["finalists"]]
+    assert len(set(losses)) == 3  # three runs, not one scored three times
+    assert log["finalist"] == int(np.argmin(losses))
+    assert len(starts) == 3  # three models went through the coarse stage, from the same pose
+    (rotation, articulation), *others = starts.values()
+    for other_rotation, other_articulation in others:
+        assert torch.equal(rotation, other_rotation) and torch.equal(articulation, other_articulation)
+    with pytest.raises(InputError, match="coarse_tries"):
+        fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(coarse_tries=0), show_progress=False)
 
 
 def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypatch):

@@ -24,6 +24,11 @@ Schedule, and why:
    fit at full resolution and a lower learning rate (`fine_lr`);
 4. optionally, a last bone search from the fine fit's settled pose and a polish (`polish_steps`).
 
+`restarts` runs the whole schedule that many times with other seeds and
+writes the run whose final image loss (one shared scoring render) is lowest:
+the searches' greedy choices make runs differ, and the loss tells good runs
+from bad ones.
+
 Writes under --out: poses.json (per frame: root pose, bone rotations, and a
 3x4 `projection` from the posed mesh's homogeneous coordinates to
 full-frame pixels, u right, v down), meshes/<frame:07d>.ply (the input mesh
@@ -80,6 +85,12 @@ class FitConfig:
     searches; the one with the lowest loss at its end goes on to the fine stage. Each costs a
     coarse stage; a second one, started from a different candidate, is a second chance against
     a search or a noisy gradient leading the first astray."""
+    coarse_tries: int = 1
+    """Runs of the coarse stage and its searches from each of those candidates, each run from a copy
+    of the candidate with its own render seeds; the lowest loss at their end goes on. The runs
+    diverge (noisy gradients, greedy per-frame choices), and that loss tells a good outcome from a
+    bad one (see the README's fit section), so more tries make a good outcome likelier at about
+    75 s each on the horse clip."""
     pose_library: bool = True
     """Start each candidate from the gait library's motion (walk, trot or gallop, either lead, a
     phase and a phase rate) that matches the clip best, when it beats the rest pose."""
@@ -160,6 +171,8 @@ class FitConfig:
         for name in ("lr", "fine_lr"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
+        if int(self.coarse_tries) < 1:
+            raise InputError(f"fit: coarse_tries must be >= 1, got {self.coarse_tries}")
         if not 0.0 < self.max_angle_deg < 180.0:
             raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
 
@@ -627,7 +640,7 @@ def _search_widths(cfg: FitConfig) -> tuple[int, int, int]:
 def _run_length(cfg: FitConfig) -> int:
     """Adam steps of one run of the schedule (the progress bar's unit)."""
     keep, twins, finalist_count = _search_widths(cfg)
-    return cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + cfg.fine_steps + cfg.polish_steps
+    return cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_tries * cfg.coarse_steps + cfg.fine_steps + cfg.polish_steps
 
 
 @dataclass
@@ -702,30 +715,38 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
                 log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "loss": loss})
                 tried.append((loss, len(tried), candidate))
         finalists = [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
+    def copied(model: _ClipModel) -> _ClipModel:
+        twin = new_model(model.root_rotation.detach(), model.root_translation.detach())
+        twin.load_state_dict(model.state_dict())
+        return twin
+
+    trials = [(rank, attempt, candidate if attempt == 0 else copied(candidate))  # copies before any of them moves
+              for rank, candidate in enumerate(finalists) for attempt in range(cfg.coarse_tries)]
     finished = []
-    for rank, candidate in enumerate(finalists):
+    for rank, attempt, candidate in trials:
         moves = {"tail_root": [], "bone_search": [], "leg_swaps": []}
         params = _stage_params(candidate, True, shade, cfg)
         half = cfg.coarse_steps // 2
+        search_seed = cfg.seed * 100003 + 1009 * attempt  # the steps' seeds differ anyway (one counter)
         for stage_steps in (half, cfg.coarse_steps - half):
             steps.run(candidate, params, stage_steps, coarse, True, shade)
             clock.lap("coarse")
             if cfg.tail_root_search and not moves["tail_root"]:
-                moves["tail_root"].append(_search_tail_root(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 13))
+                moves["tail_root"].append(_search_tail_root(candidate, rest, faces, w2c, fov, fine, cfg, shade, search_seed + 13))
                 searched("tail_root_search")
             if cfg.bone_search:
-                moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
+                moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, search_seed + 11))
                 searched("bone_search")
             if cfg.leg_swaps:
-                moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
+                moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, search_seed + 7))
                 searched("leg_swaps")
         with torch.no_grad():  # every finalist scored by the same render (seed) at the fine size
             loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 17)[0])
-        finished.append((loss, rank, candidate, moves))
-        log["finalists"].append({"candidate_rank": rank, "loss": loss})
-    _, rank, model, moves = min(finished, key=lambda item: item[:2])
+        finished.append((loss, len(finished), candidate, moves))
+        log["finalists"].append({"candidate_rank": rank, "try": attempt, "loss": loss})
+    _, chosen, model, moves = min(finished, key=lambda item: item[:2])
     log.update(moves)  # the searches' choices of the finalist that goes on
-    log["finalist"] = rank
+    log["finalist"] = chosen
     params = _stage_params(model, True, shade, cfg, lr=cfg.fine_lr)
     steps.run(model, params, cfg.fine_steps, fine, True, shade)
     clock.lap("fine")

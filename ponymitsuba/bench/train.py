@@ -6,7 +6,8 @@ Adam steps on that clip: seconds per step (median after warm-up), the peak
 resident memory of the process, and the share of the step spent in Mitsuba:
 the `render` call of the step (forward) plus its backward pass, timed by
 autograd markers on the render's inputs and output (from the gradient's
-arrival at the image to its arrival at the vertices / light / albedo).
+arrival at the image to its arrival at the vertices / light / albedo), and the JIT kernels a step
+launches and compiles (none should be compiled once warm: see `_KernelCounter`).
 
     python -m ponymitsuba.bench.train --json
 """
@@ -59,6 +60,40 @@ class _Stamp(torch.autograd.Function):
         return grad, None
 
 
+class _KernelCounter:
+    """Counts the JIT kernels a step launches and how many of them were new to the process.
+
+    A kernel is new when it missed drjit's in-memory cache: compiled, or loaded from the disk
+    cache (which an earlier run of this same benchmark filled, so it would hide compilation).
+    A value that changes per step and reaches a kernel as a constant shows up here as
+    compilations at every step.
+    """
+
+    def __enter__(self):
+        import drjit as dr
+
+        self._was = dr.flag(dr.JitFlag.KernelHistory)
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        dr.kernel_history()
+        return self
+
+    def __exit__(self, *exc):
+        import drjit as dr
+
+        dr.set_flag(dr.JitFlag.KernelHistory, self._was)
+
+    def reset(self) -> None:
+        import drjit as dr
+
+        dr.kernel_history()  # reading clears it
+
+    def counts(self) -> dict:
+        import drjit as dr
+
+        launched = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        return {"kernels": len(launched), "kernels_compiled": sum(1 for k in launched if not k["cache_hit"] or k["cache_disk"])}
+
+
 def _timed_render(render, clock: _Clock):
     """Wrap a task's `_render(vertices, faces, cameras, lights, albedo, settings)` with the clock."""
     from ponymitsuba.render import Lights
@@ -99,18 +134,20 @@ def run(steps: int = 10, warmup: int = 2, resolution: int = 128, frames: int = 1
     optimiser = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.trainer.lr)
     batch = _batch(train[0])
     rows = []
-    for index in range(warmup + steps):
-        clock.reset()
-        start = time.perf_counter()
-        out = task.step(model, batch, step=index, render_seed=1000 + index, want_images=False)
-        optimiser.zero_grad()
-        out.loss.backward()
-        optimiser.step()
-        seconds = time.perf_counter() - start
-        if index >= warmup:
-            rows.append({"step_s": seconds, "mitsuba_forward_s": clock.forward, "mitsuba_backward_s": clock.backward})
-            if progress:
-                progress(rows[-1])
+    with _KernelCounter() as kernels:
+        for index in range(warmup + steps):
+            clock.reset()
+            kernels.reset()
+            start = time.perf_counter()
+            out = task.step(model, batch, step=index, render_seed=1000 + index, want_images=False)
+            optimiser.zero_grad()
+            out.loss.backward()
+            optimiser.step()
+            seconds = time.perf_counter() - start
+            if index >= warmup:
+                rows.append({"step_s": seconds, "mitsuba_forward_s": clock.forward, "mitsuba_backward_s": clock.backward, **kernels.counts()})
+                if progress:
+                    progress(rows[-1])
     step_s = [r["step_s"] for r in rows]
     mitsuba_s = [r["mitsuba_forward_s"] + r["mitsuba_backward_s"] for r in rows]
     return {
@@ -128,6 +165,8 @@ def run(steps: int = 10, warmup: int = 2, resolution: int = 128, frames: int = 1
         "mitsuba_forward_seconds": statistics.median(r["mitsuba_forward_s"] for r in rows),
         "mitsuba_backward_seconds": statistics.median(r["mitsuba_backward_s"] for r in rows),
         "mitsuba_share": sum(mitsuba_s) / sum(step_s),
+        "kernels_per_step": statistics.median(r["kernels"] for r in rows),
+        "kernels_compiled_per_step": statistics.mean(r["kernels_compiled"] for r in rows),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,  # kilobytes on Linux
     }
 
@@ -138,6 +177,7 @@ def _print_report(report: dict) -> None:
     print(f"  seconds per step      {report['seconds_per_step']:.3f} s (median of {report['steps']}, min {report['seconds_per_step_min']:.3f} s)")
     print(f"  Mitsuba per step      {report['mitsuba_seconds_per_step']:.3f} s (forward {report['mitsuba_forward_seconds']:.3f} s, backward {report['mitsuba_backward_seconds']:.3f} s)")
     print(f"  Mitsuba share         {100 * report['mitsuba_share']:.0f}% of the step")
+    print(f"  JIT kernels per step  {report['kernels_per_step']:.0f}, new to the process {report['kernels_compiled_per_step']:.1f} (0 once warm)")
     print(f"  peak RSS              {report['peak_rss_mb']:.0f} MB")
 
 
