@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 
 from ponymitsuba.dataset.video import VideoConfig, run_video
@@ -18,7 +17,7 @@ def fitted(tmp_path_factory):
     root = tmp_path_factory.mktemp("fit")
     run_video(VideoConfig(gait="walk", frames=3, resolution=96, spp=4, seed=2), root / "clip")
     mesh = json.loads((root / "clip" / "ground_truth.json").read_text())["source"]["mesh"]
-    cfg = FitConfig(resolution=64, coarse_resolution=48, hypotheses=4, hypothesis_steps=15, candidates=1, candidate_steps=15, pose_library=False, coarse_steps=40, fine_steps=25, polish_steps=10)
+    cfg = FitConfig(resolution=64, coarse_resolution=48, hypotheses=4, hypothesis_steps=15, candidates=1, candidate_steps=15, pose_library=False, coarse_candidates=1, coarse_steps=40, fine_steps=25, polish_steps=10)
     metrics = fit_clip(root / "clip", mesh, root / "out", cfg, show_progress=False)
     return root, mesh, metrics
 
@@ -64,32 +63,15 @@ def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fi
     assert log["finalist"] == int(np.argmin(losses))
 
 
-def test_coarse_tries_start_from_one_candidate_and_the_lowest_loss_goes_on(fitted, tmp_path, monkeypatch):
-    import ponymitsuba.train.fit as fit_module
-
+def test_each_start_tries_its_best_library_motions_as_candidates(fitted, tmp_path):
     root, mesh, _ = fitted
-    starts = {}  # model -> its pose when its coarse stage began
-    run = fit_module._Optimiser.run
-
-    def recording(self, model, params, steps, *args):
-        if steps == 3 and id(model) not in starts:  # the first half of a coarse stage (6 steps)
-            starts[id(model)] = (model.root_rotation.detach().clone(), model.articulation.detach().clone())
-        return run(self, model, params, steps, *args)
-
-    monkeypatch.setattr(fit_module._Optimiser, "run", recording)
-    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
-                    coarse_steps=6, fine_steps=1, coarse_tries=3, bone_search=False, leg_swaps=False, tail_root_search=False)
-    log = fit_clip(root / "clip", mesh, tmp_path / "tries", cfg, show_progress=False)["search"]
-    assert [(f["candidate_rank"], f["try"]) for f in log["finalists"]] == [(0, 0), (0, 1), (0, 2)]
-    losses = [f["loss"] for f in log["finalists"]]
-    assert len(set(losses)) == 3  # three runs, not one scored three times
-    assert log["finalist"] == int(np.argmin(losses))
-    assert len(starts) == 3  # three models went through the coarse stage, from the same pose
-    (rotation, articulation), *others = starts.values()
-    for other_rotation, other_articulation in others:
-        assert torch.equal(rotation, other_rotation) and torch.equal(articulation, other_articulation)
-    with pytest.raises(InputError, match="coarse_tries"):
-        fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(coarse_tries=0), show_progress=False)
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=2, candidates=1, candidate_steps=2, library_motions=2, coarse_candidates=1,
+                    coarse_steps=2, fine_steps=1, bone_search=False, leg_swaps=False, tail_root_search=False)
+    log = fit_clip(root / "clip", mesh, tmp_path / "motions", cfg, show_progress=False)["search"]
+    assert [(c["depth_flipped"], c["motion"]) for c in log["candidates"]] == [(False, 0), (False, 1), (True, 2), (True, 3)]
+    for first, second in (log["library_poses"][:2], log["library_poses"][2:]):  # per start: its two best, best first
+        assert first["adopted"] and second["adopted"] and first["loss"] <= second["loss"]
+        assert (first["gait"], first["lead"], first["phase0"], first["phase_step"]) != (second["gait"], second["lead"], second["phase0"], second["phase_step"])
 
 
 def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypatch):
@@ -105,7 +87,7 @@ def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypat
         return model, log
 
     monkeypatch.setattr(fit_module, "_fit_once", recording)
-    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False, coarse_candidates=1,
                     coarse_steps=4, fine_steps=2, bone_search=False, leg_swaps=False, tail_root_search=False, restarts=3, seed=5)
     log = fit_clip(root / "clip", mesh, tmp_path / "restarts", cfg, show_progress=False)["search"]
     assert [r["seed"] for r in log["restarts"]] == [5, 6, 7] == [seed for seed, _ in runs]
@@ -114,8 +96,9 @@ def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypat
     written = json.loads((tmp_path / "restarts" / "poses.json").read_text())
     assert written["config"]["seed"] == 5 and written["config"]["restarts"] == 3  # the user's config
     np.testing.assert_allclose([f["root_pose"]["axis_angle"] for f in written["frames"]], runs[chosen][1].numpy(), atol=1e-6)
-    with pytest.raises(InputError, match="restarts"):
-        fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(restarts=0), show_progress=False)
+    for bad in ({"restarts": 0}, {"library_motions": 0}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
 
 
 def test_mirrored_legs_pose_the_mirror_image():
@@ -286,7 +269,7 @@ def test_the_fine_stage_runs_at_its_own_learning_rate(fitted, tmp_path, monkeypa
         return original(self, model, params, steps, targets, articulate, shade)
 
     monkeypatch.setattr(fit_module._Optimiser, "run", recording)
-    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=1, candidates=1, candidate_steps=1, pose_library=False,
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=1, candidates=1, candidate_steps=1, pose_library=False, coarse_candidates=1,
                     coarse_steps=2, fine_steps=3, polish_steps=2, bone_search=False, leg_swaps=False, tail_root_search=False, lr=0.05, fine_lr=0.004)
     log = fit_clip(root / "clip", mesh, tmp_path / "lr", cfg, show_progress=False)["search"]
     *searching, fine, polish = calls
@@ -383,3 +366,37 @@ def test_the_fine_stage_keeps_a_right_pose_where_the_search_rate_walks_away(tmp_
             errors[name] = error(walked)
     print("mean vertex error after 60 steps:", errors)
     assert errors["fine"] < 0.12 and errors["search"] > 2.0 * errors["fine"], errors
+
+
+def test_library_motions_rank_the_motion_a_clip_was_posed_with_first(tmp_path):
+    """A clip posed with one of the gait library's motions (a gait, a lead, a phase at frame 0 and
+    a phase step): `_library_motions` finds that motion first, then the next best ones, each
+    beating the current (rest) articulation."""
+    import torch
+    from scipy import ndimage
+
+    import ponymitsuba.train.fit as fit_module
+    from ponymitsuba.scenes.camera import Camera
+
+    run_video(VideoConfig(gait="trot", frames=3, resolution=96, spp=4, seed=2), tmp_path / "clip")
+    model, cfg, _, fov, _ = _ground_truth_start(tmp_path / "clip", 64)  # a root pose that sees the animal
+    rest, faces = model.instance.rest_vertices, torch.as_tensor(model.instance.mesh.faces)
+    w2c = torch.tensor(Camera(width=64, height=64).world_to_camera, dtype=torch.float32)
+    library = model.to_raw(fit_module.pose_library(model.instance.skeleton))  # [G, L, P, 20, 3]
+    gait, lead, phase0, step = 2, 1, 5, 1  # gallop, left lead
+    t = torch.arange(3)
+    with torch.no_grad():
+        model.articulation.copy_(library[gait, lead, (phase0 + step * t) % library.shape[2]])
+        image = fit_module._render(model, model.vertices(rest), faces, w2c, fov, 64, True, seed=3, spp=16)
+        model.articulation.zero_()
+    masks = (image[..., 3] > 0.5).float()
+    dts = torch.tensor(np.stack([np.stack([ndimage.distance_transform_edt(m == 0), ndimage.distance_transform_edt(m)]) for m in masks.numpy()]) / 64.0)
+    targets = fit_module._Targets(masks, dts.float(), image[..., :3].contiguous(), 64)
+    motions = fit_module._library_motions(model, rest, faces, w2c, fov, targets, cfg, True, seed=4, count=3)
+    assert len(motions) == 3
+    first = motions[0][1]
+    assert (first["gait"], first["lead"], first["phase0"], first["phase_step"]) == ("gallop", "left", 5 / 24, 1 / 24), [m[1] for m in motions]
+    assert torch.equal(motions[0][0], library[gait, lead, (phase0 + step * t) % library.shape[2]])
+    losses = [info["loss"] for _, info in motions]
+    assert losses == sorted(losses) and all(loss < info["rest_loss"] for loss, (_, info) in zip(losses, motions))
+    assert len({(m["gait"], m["lead"], m["phase0"], m["phase_step"]) for _, m in motions}) == 3

@@ -18,16 +18,17 @@ Schedule, and why:
    twin (the pose mirrored through the plane facing the camera: for a
    left-right symmetric animal it casts the same orthographic silhouette,
    with the legs' sides swapped, so the masks alone can barely tell them
-   apart). Each gets a short articulated fit with shading; the lowest loss
-   wins (perspective, occlusion order and shading separate the twins);
-3. the winner's coarse fit (with the discrete searches halfway and at its end), then the fine
-   fit at full resolution and a lower learning rate (`fine_lr`);
+   apart), each started from its `library_motions` best-matching gait library
+   motions. Each gets a short articulated fit with shading (perspective,
+   occlusion order and shading separate the twins);
+3. the `coarse_candidates` lowest-loss candidates' coarse fits (with the discrete searches
+   halfway and at the end); the lowest loss then goes on to the fine fit at full resolution
+   and a lower learning rate (`fine_lr`). The start decides the basin, and the loss after the
+   searches tells good basins from bad ones, so several starts go this far;
 4. optionally, a last bone search from the fine fit's settled pose and a polish (`polish_steps`).
 
 `restarts` runs the whole schedule that many times with other seeds and
-writes the run whose final image loss (one shared scoring render) is lowest:
-the searches' greedy choices make runs differ, and the loss tells good runs
-from bad ones.
+writes the run whose final image loss (one shared scoring render) is lowest.
 
 Writes under --out: poses.json (per frame: root pose, bone rotations, and a
 3x4 `projection` from the posed mesh's homogeneous coordinates to
@@ -80,17 +81,18 @@ class FitConfig:
     """Articulated steps per candidate."""
     coarse_steps: int = 80
     """Adam steps of the coarse stage."""
-    coarse_candidates: int = 1
+    coarse_candidates: int = 3
     """Candidates (the best after their brief fits) that each go through the coarse stage and its
-    searches; the one with the lowest loss at its end goes on to the fine stage. Each costs a
-    coarse stage; a second one, started from a different candidate, is a second chance against
-    a search or a noisy gradient leading the first astray."""
-    coarse_tries: int = 1
-    """Runs of the coarse stage and its searches from each of those candidates, each run from a copy
-    of the candidate with its own render seeds; the lowest loss at their end goes on. The runs
-    diverge (noisy gradients, greedy per-frame choices), and that loss tells a good outcome from a
-    bad one (see the README's fit section), so more tries make a good outcome likelier at about
-    75 s each on the horse clip."""
+    searches (about 75 s each on the horse clip); the one with the lowest loss at their end goes
+    on to the fine stage. Which basin a fit ends in is decided by its start: three coarse stages
+    from copies of one candidate ended at about the same loss (0.375-0.419 in one run, 0.406-0.419
+    in another) and both fits missed, while the loss at the end of the coarse stage tells a good
+    outcome from a bad one (0.33-0.35 in the runs that met both 0.85s, 0.38-0.47 in the others)."""
+    library_motions: int = 2
+    """Gait library motions tried per start (heading and twin), the best-matching first: each is
+    its own candidate (`_library_motions`). With 3 coarse candidates, the horse clip's fit reached
+    IoU 0.864-0.870 in four of four runs against 0.831-0.878 (0.85 in 3 of 8) with 1 motion and 1
+    coarse candidate, for about 160 s more (345 s a run)."""
     pose_library: bool = True
     """Start each candidate from the gait library's motion (walk, trot or gallop, either lead, a
     phase and a phase rate) that matches the clip best, when it beats the rest pose."""
@@ -171,8 +173,8 @@ class FitConfig:
         for name in ("lr", "fine_lr"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
-        if int(self.coarse_tries) < 1:
-            raise InputError(f"fit: coarse_tries must be >= 1, got {self.coarse_tries}")
+        if int(self.library_motions) < 1:
+            raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
         if not 0.0 < self.max_angle_deg < 180.0:
             raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
 
@@ -569,11 +571,13 @@ def pose_library(skeleton, phases: int = 24) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _adopt_library_poses(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int, chunk: int = 12) -> dict:
-    """Start the clip from the gait library's motion that matches it best, if it beats the current
-    articulation: a gait, a lead, a phase at frame 0 and a phase step per frame (the cycle run
-    forwards or backwards at up to 3/24 of a cycle per frame), so the legs start in a temporally
-    coherent pose near the right basin (legs far from their pose sit in another one)."""
+def _library_motions(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int, count: int = 1, chunk: int = 12) -> list[tuple[torch.Tensor, dict]]:
+    """The gait library's motions that match the clip best and beat the current articulation, at
+    most `count`, best first: (raw articulation [T, 20, 3], what it is). A motion is a gait, a lead,
+    a phase at frame 0 and a phase step per frame (the cycle run forwards or backwards at up to
+    3/24 of a cycle per frame), so the legs start in a temporally coherent pose near the right
+    basin (legs far from their pose sit in another one). Motions of one gait and lead differ in
+    their phase or its step."""
     frames = model.articulation.shape[0]
     library = model.to_raw(pose_library(model.instance.skeleton))  # [G, L, P, 20, 3] raw
     flat = library.reshape(-1, *library.shape[-2:])
@@ -583,20 +587,20 @@ def _adopt_library_poses(model, rest, faces, w2c, fov, targets: _Targets, cfg: F
     keep_cost, pose_costs = float(costs[0].sum()), costs[1:].reshape(*library.shape[:3], frames)  # [G, L, P, T]
     phases = library.shape[2]
     t = torch.arange(frames)
-    best = (keep_cost, None)
+    scored = []
     for step in range(-3, 4):
         for phase0 in range(phases):
-            index = (phase0 + step * t) % phases  # [T]
-            total = pose_costs[:, :, index, t].sum(-1)  # [G, L]
-            value, flat_index = total.flatten().min(0)
-            if float(value) < best[0]:
-                best = (float(value), (int(flat_index) // total.shape[1], int(flat_index) % total.shape[1], phase0, step))
-    if best[1] is None:
-        return {"adopted": False}
-    g, lead, phase0, step = best[1]
-    model.articulation.copy_(library[g, lead, (phase0 + step * t) % phases])
-    return {"adopted": True, "gait": LIBRARY_GAITS[g], "lead": LIBRARY_LEADS[lead], "phase0": phase0 / phases, "phase_step": step / phases,
-            "loss": best[0] / frames, "rest_loss": keep_cost / frames}
+            total = pose_costs[:, :, (phase0 + step * t) % phases, t].sum(-1)  # [G, L]
+            for g in range(total.shape[0]):
+                for lead in range(total.shape[1]):
+                    if float(total[g, lead]) < keep_cost:
+                        scored.append((float(total[g, lead]), g, lead, phase0, step))
+    motions = []
+    for value, g, lead, phase0, step in sorted(scored)[: max(1, count)]:
+        info = {"adopted": True, "gait": LIBRARY_GAITS[g], "lead": LIBRARY_LEADS[lead], "phase0": phase0 / phases, "phase_step": step / phases,
+                "loss": value / frames, "rest_loss": keep_cost / frames}
+        motions.append((library[g, lead, (phase0 + step * t) % phases], info))
+    return motions
 
 
 # --------------------------------------------------------------------------- driver
@@ -631,16 +635,16 @@ def _prepare(mesh: str, cfg: FitConfig):
 
 
 def _search_widths(cfg: FitConfig) -> tuple[int, int, int]:
-    """(headings kept, starts per heading, finalists) of the schedule."""
+    """(headings kept, candidates per heading (at most), finalists) of the schedule."""
     keep = max(1, min(cfg.candidates, cfg.hypotheses)) if cfg.candidates > 0 else 1
-    twins = 2 if cfg.candidates > 0 else 1
-    return keep, twins, min(max(1, cfg.coarse_candidates), keep * twins)
+    per_heading = (2 if cfg.candidates > 0 else 1) * (cfg.library_motions if cfg.pose_library else 1)
+    return keep, per_heading, min(max(1, cfg.coarse_candidates), keep * per_heading)
 
 
 def _run_length(cfg: FitConfig) -> int:
     """Adam steps of one run of the schedule (the progress bar's unit)."""
-    keep, twins, finalist_count = _search_widths(cfg)
-    return cfg.hypotheses * cfg.hypothesis_steps + (keep * twins * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_tries * cfg.coarse_steps + cfg.fine_steps + cfg.polish_steps
+    keep, per_heading, finalist_count = _search_widths(cfg)
+    return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + cfg.fine_steps + cfg.polish_steps
 
 
 @dataclass
@@ -706,44 +710,43 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
         for _, h, heading in headings[:keep]:
             for flipped in (False, True):
                 root = _depth_flipped_root(heading.root_rotation, world_to_camera) if flipped else heading.root_rotation.detach()
-                candidate = new_model(root, heading.root_translation.detach())
+                start = new_model(root, heading.root_translation.detach())
+                motions = [(None, {"adopted": False})]
                 if cfg.pose_library:
-                    log["library_poses"].append(_adopt_library_poses(candidate, rest, faces, w2c, fov, coarse, cfg, shade, cfg.seed * 100003 + 5))
+                    motions = _library_motions(start, rest, faces, w2c, fov, coarse, cfg, shade, cfg.seed * 100003 + 5, cfg.library_motions) or motions
                     searched("pose_library")
-                loss = steps.run(candidate, _stage_params(candidate, True, shade, cfg), cfg.candidate_steps, coarse, True, shade)
-                clock.lap("candidates")
-                log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "loss": loss})
-                tried.append((loss, len(tried), candidate))
+                for motion, info in motions:
+                    candidate = new_model(root, heading.root_translation.detach())
+                    if motion is not None:
+                        with torch.no_grad():
+                            candidate.articulation.copy_(motion)
+                    log["library_poses"].append(info)
+                    loss = steps.run(candidate, _stage_params(candidate, True, shade, cfg), cfg.candidate_steps, coarse, True, shade)
+                    clock.lap("candidates")
+                    log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "motion": len(log["library_poses"]) - 1, "loss": loss})
+                    tried.append((loss, len(tried), candidate))
         finalists = [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
-    def copied(model: _ClipModel) -> _ClipModel:
-        twin = new_model(model.root_rotation.detach(), model.root_translation.detach())
-        twin.load_state_dict(model.state_dict())
-        return twin
-
-    trials = [(rank, attempt, candidate if attempt == 0 else copied(candidate))  # copies before any of them moves
-              for rank, candidate in enumerate(finalists) for attempt in range(cfg.coarse_tries)]
     finished = []
-    for rank, attempt, candidate in trials:
+    for rank, candidate in enumerate(finalists):
         moves = {"tail_root": [], "bone_search": [], "leg_swaps": []}
         params = _stage_params(candidate, True, shade, cfg)
         half = cfg.coarse_steps // 2
-        search_seed = cfg.seed * 100003 + 1009 * attempt  # the steps' seeds differ anyway (one counter)
         for stage_steps in (half, cfg.coarse_steps - half):
             steps.run(candidate, params, stage_steps, coarse, True, shade)
             clock.lap("coarse")
             if cfg.tail_root_search and not moves["tail_root"]:
-                moves["tail_root"].append(_search_tail_root(candidate, rest, faces, w2c, fov, fine, cfg, shade, search_seed + 13))
+                moves["tail_root"].append(_search_tail_root(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 13))
                 searched("tail_root_search")
             if cfg.bone_search:
-                moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, search_seed + 11))
+                moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 11))
                 searched("bone_search")
             if cfg.leg_swaps:
-                moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, search_seed + 7))
+                moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
                 searched("leg_swaps")
         with torch.no_grad():  # every finalist scored by the same render (seed) at the fine size
             loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 17)[0])
-        finished.append((loss, len(finished), candidate, moves))
-        log["finalists"].append({"candidate_rank": rank, "try": attempt, "loss": loss})
+        finished.append((loss, rank, candidate, moves))
+        log["finalists"].append({"candidate_rank": rank, "loss": loss})
     _, chosen, model, moves = min(finished, key=lambda item: item[:2])
     log.update(moves)  # the searches' choices of the finalist that goes on
     log["finalist"] = chosen
