@@ -86,13 +86,16 @@ class FitConfig:
     searches (about 75 s each on the horse clip); the one with the lowest loss at their end goes
     on to the fine stage. Which basin a fit ends in is decided by its start: three coarse stages
     from copies of one candidate ended at about the same loss (0.375-0.419 in one run, 0.406-0.419
-    in another) and both fits missed, while the loss at the end of the coarse stage tells a good
-    outcome from a bad one (0.33-0.35 in the runs that met both 0.85s, 0.38-0.47 in the others)."""
+    in another) and both fits missed, while the loss at the end of the coarse stage mostly tells a
+    good outcome from a bad one (0.345 and 0.349 in the two of eight single-candidate runs that met
+    both 0.85s, 0.392-0.469 in the others). With 3, the start that went on was not the first-ranked
+    one in 3 of 4 runs."""
     library_motions: int = 2
     """Gait library motions tried per start (heading and twin), the best-matching first: each is
     its own candidate (`_library_motions`). With 3 coarse candidates, the horse clip's fit reached
-    IoU 0.864-0.870 in four of four runs against 0.831-0.878 (0.85 in 3 of 8) with 1 motion and 1
-    coarse candidate, for about 160 s more (345 s a run)."""
+    IoU 0.864-0.891 and PCK 0.820-0.910 in four runs (both >= 0.85 in two) against IoU 0.831-0.878
+    (>= 0.85 in 3 of 8) and PCK 0.764-0.910 with 1 motion and 1 coarse candidate, for about 160 s
+    more (345 s a run)."""
     pose_library: bool = True
     """Start each candidate from the gait library's motion (walk, trot or gallop, either lead, a
     phase and a phase rate) that matches the clip best, when it beats the rest pose."""
