@@ -5,7 +5,7 @@ as the CLI (a subprocess) given the horse's rest mesh; the scores come from `pos
 `meshes/` alone (`ponymitsuba.fit_score`: exact triangle-union silhouettes and the ground
 truth's 20 landmark vertices), never from the fitting code. The oracle beside it is the 3D
 least-squares rig fit with known correspondence (rig refinement on), written in the same
-format and scored the same way. Run with -s to see the figures. Slow (about 6-11 minutes).
+format and scored the same way. Run with -s to see the figures. Slow (about 6 minutes).
 
 Issue 5 asks for mask IoU >= 0.85 and PCK@0.1 >= 0.85 in under 10 minutes; the fit reaches that
 in some runs but not all (README, "Fitting a clip": runs differ because Mitsuba's multi-threaded
@@ -71,5 +71,6 @@ def test_fit_from_masks_and_shading(gallop):
     print(f"\nfit: mask IoU {scores['mask_iou']:.3f}, PCK@0.1 {scores['pck@0.1']:.3f}, {seconds:.0f} s")
     assert len(list((root / "fit" / "overlays").glob("*.png"))) == 10 and (root / "fit" / "overlays.mp4").stat().st_size > 0
     print(f"issue 5 acceptance (IoU and PCK >= 0.85, < 600 s): {'met' if scores['mask_iou'] >= 0.85 and scores['pck@0.1'] >= 0.85 and seconds < 600 else 'not met'}")
-    assert scores["mask_iou"] > 0.80 and scores["pck@0.1"] > 0.60  # measured 0.819-0.861 and 0.640-0.933 (3 runs); README clip since fine_lr: 0.844-0.871, 0.809-0.899; this clip 0.866, 0.888
+    # Measured with 2 library motions and 3 coarse candidates: README clip 0.864-0.891 and 0.820-0.910 (4 runs); this clip 0.887, 0.938.
+    assert scores["mask_iou"] > 0.84 and scores["pck@0.1"] > 0.75
     assert seconds < 600.0

@@ -3,7 +3,7 @@
 The command line of the README (`render dataset`, then `train --config quick`), run as subprocesses;
 the held-out IoU comes from the run's summary (`Stage1Task.evaluate`: the refined prediction, with
 the network's own beside it). Issue 5 asks for >= 0.80 in under 30 minutes on 2 cores. Slow (about
-23 minutes on a quiet 2-core machine).
+15 minutes on a quiet 2-core machine; 24 before the renderer stopped compiling kernels at every step).
 """
 
 import json
