@@ -7,7 +7,9 @@ resident memory of the process, and the share of the step spent in Mitsuba:
 the `render` call of the step (forward) plus its backward pass, timed by
 autograd markers on the render's inputs and output (from the gradient's
 arrival at the image to its arrival at the vertices / light / albedo), and the JIT kernels a step
-launches and compiles (none should be compiled once warm: see `_KernelCounter`).
+launches and compiles (none should be compiled once warm: see `_KernelCounter`;
+its kernel history is on during the timed steps, so their times include its
+bookkeeping).
 
     python -m ponymitsuba.bench.train --json
 """
