@@ -773,6 +773,7 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
 
     cfg = cfg or FitConfig()
     cfg.validate()
+    torch.manual_seed(cfg.seed)  # (each run of the schedule seeds again with its own)
     out = Path(out)
     sequence = load_sequence(data, ClipDataConfig(resolution=cfg.resolution))
     indices = list(range(len(sequence)))[: cfg.frames]
