@@ -71,6 +71,6 @@ def test_fit_from_masks_and_shading(gallop):
     print(f"\nfit: mask IoU {scores['mask_iou']:.3f}, PCK@0.1 {scores['pck@0.1']:.3f}, {seconds:.0f} s")
     assert len(list((root / "fit" / "overlays").glob("*.png"))) == 10 and (root / "fit" / "overlays.mp4").stat().st_size > 0
     print(f"issue 5 acceptance (IoU and PCK >= 0.85, < 600 s): {'met' if scores['mask_iou'] >= 0.85 and scores['pck@0.1'] >= 0.85 and seconds < 600 else 'not met'}")
-    # Measured with 2 library motions and 3 coarse candidates: README clip 0.864-0.891 and 0.820-0.910 (4 runs); this clip 0.887, 0.938.
+    # Measured with 2 library motions and 3 coarse candidates: README clip 0.851-0.891 and 0.820-0.910 (5 runs); this clip 0.887, 0.938.
     assert scores["mask_iou"] > 0.84 and scores["pck@0.1"] > 0.75
     assert seconds < 600.0

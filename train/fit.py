@@ -89,13 +89,13 @@ class FitConfig:
     in another) and both fits missed, while the loss at the end of the coarse stage mostly tells a
     good outcome from a bad one (0.345 and 0.349 in the two of eight single-candidate runs that met
     both 0.85s, 0.392-0.469 in the others). With 3, the start that went on was not the first-ranked
-    one in 3 of 4 runs."""
+    one in 3 of 5 runs."""
     library_motions: int = 2
     """Gait library motions tried per start (heading and twin), the best-matching first: each is
     its own candidate (`_library_motions`). With 3 coarse candidates, the horse clip's fit reached
-    IoU 0.864-0.891 and PCK 0.820-0.910 in four runs (both >= 0.85 in two) against IoU 0.831-0.878
-    (>= 0.85 in 3 of 8) and PCK 0.764-0.910 with 1 motion and 1 coarse candidate, for about 160 s
-    more (345 s a run)."""
+    IoU 0.851-0.891 and PCK 0.820-0.910 in five runs (both >= 0.85 in three) against IoU
+    0.831-0.878 (>= 0.85 in 3 of 8) and PCK 0.764-0.910 with 1 motion and 1 coarse candidate,
+    for about 160 s more (341-385 s a run)."""
     pose_library: bool = True
     """Start each candidate from the gait library's motion (walk, trot or gallop, either lead, a
     phase and a phase rate) that matches the clip best, when it beats the rest pose."""
