@@ -126,19 +126,19 @@ def _silhouette_term(scene, camera: Pinhole, shading: bool, lights, grad: mi.Flo
     frames = len(scene.shapes)
     with dr.suspend_grad():
         # Each frame's silhouette edges, concatenated; frame b owns one segment of the global CDF.
-        edge_lists, weight_lists, totals = [], [], []
+        # Joined on the host: dr.concat bakes each part's offset into its kernel, and the parts'
+        # lengths (the silhouettes' edge counts) change at every step.
+        edge_lists, weight_lists = [], []
         for b, shape in enumerate(scene.shapes):
             viewpoint = mi.ScalarPoint3f(*[float(c) for c in scene.offsets[b]])
             indices, weights = shape.precompute_silhouette(viewpoint)
-            edge_lists.append(indices)
-            weight_lists.append(weights)
-            totals.append(float(dr.sum(weights)[0]) if dr.width(weights) else 0.0)
+            edge_lists.append(np.asarray(indices, dtype=np.uint32))
+            weight_lists.append(np.asarray(weights, dtype=np.float32))
+        totals = [float(weights.sum()) for weights in weight_lists]
         if sum(totals) <= 0.0:
             return mi.Float(0.0)
-        # Joined on the host: dr.concat bakes each part's offset into its kernel, and the parts'
-        # lengths (the silhouettes' edge counts) change at every step.
-        distribution = mi.DiscreteDistribution(mi.Float(np.concatenate([np.asarray(w, dtype=np.float32) for w in weight_lists])))
-        all_edges = mi.UInt32(np.concatenate([np.asarray(e, dtype=np.uint32) for e in edge_lists]))
+        distribution = mi.DiscreteDistribution(mi.Float(np.concatenate(weight_lists)))
+        all_edges = mi.UInt32(np.concatenate(edge_lists))
         starts = [sum(totals[:b]) for b in range(frames)]
         # The sums change at every step: as opaque variables, not kernel constants (new kernels each step).
         grand_total = dr.opaque(mi.Float, sum(totals))
