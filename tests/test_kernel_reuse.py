@@ -6,9 +6,10 @@ constants: a constant that changes compiles a new LLVM kernel at every step,
 which cost about three quarters of a 64 px fitting step before it was found.
 """
 
-import drjit as dr
 import pytest
 import torch
+
+from ponymitsuba.bench.train import KernelCounter
 
 from ponymitsuba.instance import builtin_instance
 from ponymitsuba.render import Lights, RenderSettings, render
@@ -36,15 +37,8 @@ def test_a_warm_step_with_a_new_pose_and_seed_compiles_no_kernels(mode):
     cameras = torch.stack([torch.tensor(Camera.orbit(az, 10).world_to_camera, dtype=torch.float32) for az in (60, 150, -40)])
     _step(rest, faces, cameras, mode, 0.00, seed=11)  # compiles
     _step(rest, faces, cameras, mode, 0.02, seed=12)
-    was = dr.flag(dr.JitFlag.KernelHistory)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history()  # clear
+    with KernelCounter() as kernels:  # a kernel loaded from the disk cache counts as new (an earlier run compiled it)
         _step(rest, faces, cameras, mode, 0.04, seed=13)  # other silhouettes, other seed
-        history = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, was)
-    # A kernel loaded from the disk cache was new to this process (an earlier run compiled it).
-    compiled = [(k["size"], k["operation_count"]) for k in history if not k["cache_hit"] or k["cache_disk"]]
+        history, compiled = kernels.take()
     assert history, "the step launched no kernels: the history did not record"
-    assert not compiled, f"{len(compiled)} of {len(history)} kernels compiled anew (size, ops): {compiled}"
+    assert not compiled, f"{len(compiled)} of {len(history)} kernels compiled anew (size, ops): {[(k['size'], k['operation_count']) for k in compiled]}"

@@ -7,7 +7,7 @@ resident memory of the process, and the share of the step spent in Mitsuba:
 the `render` call of the step (forward) plus its backward pass, timed by
 autograd markers on the render's inputs and output (from the gradient's
 arrival at the image to its arrival at the vertices / light / albedo), and the JIT kernels a step
-launches and compiles (none should be compiled once warm: see `_KernelCounter`;
+launches and compiles (none should be compiled once warm: see `KernelCounter`;
 its kernel history is on during the timed steps, so their times include its
 bookkeeping).
 
@@ -62,7 +62,7 @@ class _Stamp(torch.autograd.Function):
         return grad, None
 
 
-class _KernelCounter:
+class KernelCounter:
     """Counts the JIT kernels a step launches and how many of them were new to the process.
 
     A kernel is new when it missed drjit's in-memory cache: compiled, or loaded from the disk
@@ -89,11 +89,12 @@ class _KernelCounter:
 
         dr.kernel_history()  # reading clears it
 
-    def counts(self) -> dict:
+    def take(self) -> tuple[list[dict], list[dict]]:
+        """(JIT kernels launched, those new to the process) since the last reset or take."""
         import drjit as dr
 
         launched = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-        return {"kernels": len(launched), "kernels_compiled": sum(1 for k in launched if not k["cache_hit"] or k["cache_disk"])}
+        return launched, [k for k in launched if not k["cache_hit"] or k["cache_disk"]]
 
 
 def _timed_render(render, clock: _Clock):
@@ -136,7 +137,7 @@ def run(steps: int = 10, warmup: int = 2, resolution: int = 128, frames: int = 1
     optimiser = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.trainer.lr)
     batch = _batch(train[0])
     rows = []
-    with _KernelCounter() as kernels:
+    with KernelCounter() as kernels:
         for index in range(warmup + steps):
             clock.reset()
             kernels.reset()
@@ -147,7 +148,9 @@ def run(steps: int = 10, warmup: int = 2, resolution: int = 128, frames: int = 1
             optimiser.step()
             seconds = time.perf_counter() - start
             if index >= warmup:
-                rows.append({"step_s": seconds, "mitsuba_forward_s": clock.forward, "mitsuba_backward_s": clock.backward, **kernels.counts()})
+                launched, compiled = kernels.take()
+                rows.append({"step_s": seconds, "mitsuba_forward_s": clock.forward, "mitsuba_backward_s": clock.backward,
+                             "kernels": len(launched), "kernels_compiled": len(compiled)})
                 if progress:
                     progress(rows[-1])
     step_s = [r["step_s"] for r in rows]
