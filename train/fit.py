@@ -590,19 +590,18 @@ def _library_motions(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitCo
     keep_cost, pose_costs = float(costs[0].sum()), costs[1:].reshape(*library.shape[:3], frames)  # [G, L, P, T]
     phases = library.shape[2]
     t = torch.arange(frames)
-    scored = []
-    for step in range(-3, 4):
-        for phase0 in range(phases):
-            total = pose_costs[:, :, (phase0 + step * t) % phases, t].sum(-1)  # [G, L]
-            for g in range(total.shape[0]):
-                for lead in range(total.shape[1]):
-                    if float(total[g, lead]) < keep_cost:
-                        scored.append((float(total[g, lead]), g, lead, phase0, step))
+    phase_steps, phase0s = torch.arange(-3, 4), torch.arange(phases)
+    index = (phase0s[None, :, None] + phase_steps[:, None, None] * t) % phases  # [S, P, T]: each motion's phase per frame
+    totals = pose_costs[:, :, index, t].sum(-1)  # [G, L, S, P]
     motions = []
-    for value, g, lead, phase0, step in sorted(scored)[: max(1, count)]:
-        info = {"adopted": True, "gait": LIBRARY_GAITS[g], "lead": LIBRARY_LEADS[lead], "phase0": phase0 / phases, "phase_step": step / phases,
-                "loss": value / frames, "rest_loss": keep_cost / frames}
-        motions.append((library[g, lead, (phase0 + step * t) % phases], info))
+    for flat in torch.argsort(totals.flatten())[: max(1, count)].tolist():
+        g, lead, s, phase0 = np.unravel_index(flat, totals.shape)
+        value = float(totals[g, lead, s, phase0])
+        if value >= keep_cost:
+            break
+        info = {"adopted": True, "gait": LIBRARY_GAITS[g], "lead": LIBRARY_LEADS[lead], "phase0": int(phase0) / phases,
+                "phase_step": int(phase_steps[s]) / phases, "loss": value / frames, "rest_loss": keep_cost / frames}
+        motions.append((library[g, lead, index[s, phase0]], info))
     return motions
 
 
@@ -667,6 +666,16 @@ class _Problem:
     def frames(self) -> int:
         return int(self.fine.masks.shape[0])
 
+    @property
+    def w2c(self) -> torch.Tensor:
+        return torch.tensor(self.world_to_camera, dtype=torch.float32)
+
+    @torch.no_grad()
+    def score(self, model: _ClipModel, cfg: FitConfig, seed: int) -> float:
+        """The loss of `model` at the fine size, by one render with `seed` (models compared
+        by the same seed see the same samples)."""
+        return float(_loss(model, self.rest, self.faces, self.w2c, self.fov, self.fine, cfg, True, cfg.rgb_weight > 0, seed)[0])
+
 
 def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]:
     """One run of the schedule (module docstring) with `cfg.seed`; returns the fitted model and its log."""
@@ -674,7 +683,7 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
 
     instance, proportions, rest, faces, fov = problem.instance, problem.proportions, problem.rest, problem.faces, problem.fov
     fine, coarse, world_to_camera = problem.fine, problem.coarse, problem.world_to_camera
-    w2c = torch.tensor(world_to_camera, dtype=torch.float32)
+    w2c = problem.w2c
     indices = range(problem.frames)
     shade = cfg.rgb_weight > 0
     keep, _, finalist_count = _search_widths(cfg)
@@ -713,9 +722,9 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
         for _, h, heading in headings[:keep]:
             for flipped in (False, True):
                 root = _depth_flipped_root(heading.root_rotation, world_to_camera) if flipped else heading.root_rotation.detach()
-                start = new_model(root, heading.root_translation.detach())
                 motions = [(None, {"adopted": False})]
                 if cfg.pose_library:
+                    start = new_model(root, heading.root_translation.detach())  # rest articulation: what a motion must beat
                     motions = _library_motions(start, rest, faces, w2c, fov, coarse, cfg, shade, cfg.seed * 100003 + 5, cfg.library_motions) or motions
                     searched("pose_library")
                 for motion, info in motions:
@@ -746,8 +755,7 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
             if cfg.leg_swaps:
                 moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
                 searched("leg_swaps")
-        with torch.no_grad():  # every finalist scored by the same render (seed) at the fine size
-            loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 17)[0])
+        loss = problem.score(candidate, cfg, cfg.seed * 100003 + 17)  # every finalist by the same render
         finished.append((loss, rank, candidate, moves))
         log["finalists"].append({"candidate_rank": rank, "loss": loss})
     _, chosen, model, moves = min(finished, key=lambda item: item[:2])
@@ -785,25 +793,21 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
     faces = torch.as_tensor(instance.mesh.faces)
     fov = crop_fov(cfg.frame_fov_deg, frames)
     world_to_camera = Camera(width=cfg.resolution, height=cfg.resolution).world_to_camera  # the same at every size
-    w2c = torch.tensor(world_to_camera, dtype=torch.float32)
     fine = _targets(frames, cfg.resolution)
-    coarse = _targets(frames, cfg.coarse_resolution)
-    shade = cfg.rgb_weight > 0
-    problem = _Problem(instance, proportions, rest, faces, world_to_camera, fov, fine, coarse)
+    problem = _Problem(instance, proportions, rest, faces, world_to_camera, fov, fine, _targets(frames, cfg.coarse_resolution))
     started = time.perf_counter()
     runs, log_restarts = [], []
     with progress_bar(_run_length(cfg) * cfg.restarts, "fit", disable=not show_progress, unit="step") as bar:
         for restart in range(cfg.restarts):
             run_started = time.perf_counter()
             candidate, run_log = _fit_once(problem, replace(cfg, seed=cfg.seed + restart), bar)
-            with torch.no_grad():  # every run scored by the same render (seed) at the fine size
-                loss = float(_loss(candidate, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003 + 23)[0])
+            loss = problem.score(candidate, cfg, cfg.seed * 100003 + 23)  # every run by the same render
             runs.append((loss, restart, candidate, run_log))
             log_restarts.append({"seed": cfg.seed + restart, "loss": loss, "seconds": round(time.perf_counter() - run_started, 2)})
     _, chosen, model, log = min(runs, key=lambda item: item[:2])
     log["restarts"], log["restart"] = log_restarts, chosen
     with torch.no_grad():
-        _, image = _loss(model, rest, faces, w2c, fov, fine, cfg, True, shade, cfg.seed * 100003)
+        _, image = _loss(model, rest, faces, problem.w2c, fov, fine, cfg, True, cfg.rgb_weight > 0, cfg.seed * 100003)
     seconds = time.perf_counter() - started
     return _write_outputs(out, data, cfg, fov, sequence, indices, frames, instance, model, fine, image, seconds, log)
 
