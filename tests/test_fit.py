@@ -373,9 +373,9 @@ def test_library_motions_rank_the_motion_a_clip_was_posed_with_first(tmp_path):
     a phase step): `_library_motions` finds that motion first, then the next best ones, each
     beating the current (rest) articulation."""
     import torch
-    from scipy import ndimage
 
     import ponymitsuba.train.fit as fit_module
+    from ponymitsuba.losses import exterior_distance_transform, interior_distance_transform
     from ponymitsuba.scenes.camera import Camera
 
     run_video(VideoConfig(gait="trot", frames=3, resolution=96, spp=4, seed=2), tmp_path / "clip")
@@ -390,8 +390,8 @@ def test_library_motions_rank_the_motion_a_clip_was_posed_with_first(tmp_path):
         image = fit_module._render(model, model.vertices(rest), faces, w2c, fov, 64, True, seed=3, spp=16)
         model.articulation.zero_()
     masks = (image[..., 3] > 0.5).float()
-    dts = torch.tensor(np.stack([np.stack([ndimage.distance_transform_edt(m == 0), ndimage.distance_transform_edt(m)]) for m in masks.numpy()]) / 64.0)
-    targets = fit_module._Targets(masks, dts.float(), image[..., :3].contiguous(), 64)
+    dts = torch.stack([exterior_distance_transform(masks), interior_distance_transform(masks)], 1)  # [T, 2, R, R] as `_targets`
+    targets = fit_module._Targets(masks, dts, image[..., :3].contiguous(), 64)
     motions = fit_module._library_motions(model, rest, faces, w2c, fov, targets, cfg, True, seed=4, count=3)
     assert len(motions) == 3
     first = motions[0][1]
