@@ -53,14 +53,29 @@ def test_poses_project_the_written_meshes_onto_the_full_frame_masks(fitted):
     assert len(list((root / "out" / "overlays").glob("*.png"))) == 3
 
 
-def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fitted, tmp_path):
+@pytest.mark.parametrize("finish", [False, True])
+def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fitted, tmp_path, monkeypatch, finish):
+    """Both finalists get the coarse stage; the fine stage runs on the lower-loss one, or with
+    `finish_finalists` on both before the choice."""
+    import ponymitsuba.train.fit as fit_module
+
     root, mesh, _ = fitted
+    runs = []
+    run = fit_module._Optimiser.run
+
+    def recording(self, model, params, steps, targets, *args, **kwargs):
+        runs.append((steps, targets.resolution))
+        return run(self, model, params, steps, targets, *args, **kwargs)
+
+    monkeypatch.setattr(fit_module._Optimiser, "run", recording)
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
-                    coarse_steps=4, fine_steps=2, coarse_candidates=2, bone_search=False, leg_swaps=False, tail_root_search=False)
+                    coarse_steps=4, fine_steps=3, coarse_candidates=2, bone_search=False, leg_swaps=False, tail_root_search=False,
+                    propagate_reach=0, finish_finalists=finish)
     log = fit_clip(root / "clip", mesh, tmp_path / "two", cfg, show_progress=False)["search"]
     assert [f["candidate_rank"] for f in log["finalists"]] == [0, 1]  # the best two candidates, in order
     losses = [f["loss"] for f in log["finalists"]]
     assert log["finalist"] == int(np.argmin(losses))
+    assert runs.count((3, 48)) == (2 if finish else 1)  # fine stages (the only runs of 3 steps at 48 px)
 
 
 def test_each_start_tries_its_best_library_motions_as_candidates(fitted, tmp_path):
@@ -96,7 +111,7 @@ def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypat
     written = json.loads((tmp_path / "restarts" / "poses.json").read_text())
     assert written["config"]["seed"] == 5 and written["config"]["restarts"] == 3  # the user's config
     np.testing.assert_allclose([f["root_pose"]["axis_angle"] for f in written["frames"]], runs[chosen][1].numpy(), atol=1e-6)
-    for bad in ({"restarts": 0}, {"library_motions": 0}):
+    for bad in ({"restarts": 0}, {"library_motions": 0}, {"propagate_reach": -1}):
         with pytest.raises(InputError, match=next(iter(bad))):
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
 
@@ -164,6 +179,52 @@ def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
     assert changed["front_left"] == frames, changed
     np.testing.assert_allclose(np.degrees(found[:, 10, 0].numpy()), -35.0, atol=0.5)
     np.testing.assert_allclose(np.degrees(found[:, 9, 0].numpy()), 25.0, atol=0.5)
+
+
+def test_propagation_carries_a_part_from_the_frames_that_found_it_into_one_that_did_not():
+    """Every target frame has the front left leg in one pose off every search grid (twist
+    included); the fit has it in all frames but one, where the leg is straight:
+    `_propagate_parts` copies the leg's angles into that frame from a neighbour, exactly, and
+    leaves the other parts and frames alone."""
+    import math
+
+    import torch
+    from scipy.ndimage import distance_transform_edt
+
+    from ponymitsuba.instance import builtin_instance
+    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit import _ClipModel, _propagate_parts, _render, _Targets
+
+    resolution, frames, fov, astray = 64, 4, 12.0, 2
+    instance = builtin_instance(0, skinning="public")
+    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
+    w2c = torch.tensor(Camera(width=resolution, height=resolution).world_to_camera, dtype=torch.float32)
+    cfg = FitConfig(rgb_weight=0.0, propagate_reach=2)
+    model = _ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
+    with torch.no_grad():
+        model.root_rotation[:, 1] = math.pi / 2  # side view
+        truth = model.to_angles(model.articulation.detach()).clone()
+        truth[:, 10] = torch.tensor([math.radians(-40.0), math.radians(7.0), math.radians(-9.0)])  # hip, with side and twist
+        truth[:, 9, 0] = math.radians(62.0)
+        truth[:, 8, 0] = math.radians(-71.0)
+        target = _render(model, model.vertices(rest, rotations=truth), faces, w2c, fov, resolution, False, seed=1)[..., 3]
+        posed = model.to_raw(truth)
+        posed[astray, 8:11] = 0.0  # the leg straight in one frame
+        model.articulation.copy_(posed)
+    masks = (target > 0.5).float()
+    dts = torch.tensor(np.stack([np.stack([distance_transform_edt(m == 0), distance_transform_edt(m > 0)]) for m in masks.numpy()]) / resolution, dtype=torch.float32)
+    targets = _Targets(masks, dts, torch.zeros(frames, resolution, resolution, 3), resolution)
+
+    changed = _propagate_parts(model, rest, faces, w2c, fov, targets, cfg, False, seed=3)
+
+    assert changed["front_left"] >= 1, changed
+    found = model.articulation.detach()
+    expected = model.to_raw(truth)
+    torch.testing.assert_close(found[astray, 8:11], expected[astray, 8:11])
+    keep = [t for t in range(frames) if t != astray]
+    torch.testing.assert_close(found[keep], expected[keep])  # the frames that had it keep it (copies of it at most)
+    torch.testing.assert_close(found[:, :8], expected[:, :8])
+    torch.testing.assert_close(found[:, 11:], expected[:, 11:])
 
 
 def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():

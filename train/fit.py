@@ -21,10 +21,12 @@ Schedule, and why:
    apart), each started from its `library_motions` best-matching gait library
    motions. Each gets a short articulated fit with shading (perspective,
    occlusion order and shading separate the twins);
-3. the `coarse_candidates` lowest-loss candidates' coarse fits (with the discrete searches
-   halfway and at the end); the lowest loss then goes on to the fine fit at full resolution
-   and a lower learning rate (`fine_lr`). The start decides the basin, and the loss after the
-   searches tells good basins from bad ones, so several starts go this far;
+3. the `coarse_candidates` lowest-loss candidates' coarse fits (with the discrete moves
+   halfway and at the end: tail pivot, bone grid search, leg exchange, propagation of parts
+   between frames); the lowest loss then goes on to the fine fit at full resolution and a
+   lower learning rate (`fine_lr`), or with `finish_finalists` every finalist gets the fine
+   fit and the lowest loss after it is written. The start decides the basin, and the loss
+   after the searches tells good basins from bad ones, so several starts go this far;
 4. optionally, a last bone search from the fine fit's settled pose and a polish (`polish_steps`).
 
 `restarts` runs the whole schedule that many times with other seeds and
@@ -102,6 +104,11 @@ class FitConfig:
     leg_swaps: bool = True
     """Halfway through and at the end of the coarse stage, try exchanging the left and right
     legs (front pair, back pair) per frame and keep what lowers the loss (see `mirrored_legs`)."""
+    propagate_reach: int = 3
+    """Halfway through and at the end of the coarse stage, try in every frame each part's angles
+    (the tail, each leg: all its bones and axes) from the frames up to this many away, and keep
+    the clip-level choice where it lowers the loss (`_propagate_parts`): a part that went astray
+    in a few frames while its neighbours found it gets their pose back. 0: off."""
     bone_search: bool = True
     """Halfway through and at the end of the coarse stage, search the tail's and each leg's
     angles on a grid in every frame (`BONE_SEARCH_GROUPS`) and keep the clip-level choice
@@ -124,6 +131,14 @@ class FitConfig:
     one horse run's final pose it helped (IoU 0.871 -> 0.892, PCK 0.837 -> 0.899), on another it
     changed nothing, and two full runs with 40 steps (0.843 / 0.798, 0.827 / 0.730) did no better
     than runs without it, for about 55 s more."""
+    finish_finalists: bool = True
+    """Run the fine stage (and polish) on every finalist and write the one with the lowest loss
+    after it; off: only the finalist with the lowest loss at the end of the coarse stage gets
+    it. The fine stage then runs `coarse_candidates` times (about 60 s more on the horse clip),
+    but the loss after it tells the basins apart far better: on two horse runs the finished
+    finalists scored 0.292 / 0.339 / 0.198 and 0.268 / 0.220 / 0.347, the lowest being the
+    best by PCK each time (0.955 and 0.938, the others 0.736-0.815), and in the first the
+    coarse-stage choice would have taken another."""
     lr: float = 0.03
     """Adam learning rate (radians / mesh units / raw values) of the search and the coarse stage."""
     fine_lr: float = 0.01
@@ -150,8 +165,12 @@ class FitConfig:
     galloping horse's legs and tail swing further."""
     articulation_weight: float = 0.1
     """mean(xi^2) regulariser of the bone rotations."""
-    rig_weight: float = 10.0
-    """Regulariser of the joint offsets."""
+    rig_weight: float = 1.0
+    """Regulariser of the joint offsets (mean squared offset from the heuristic joints). At 10
+    (the previous default) the horse's 3D-oracle rig cost 0.42, more than a fit's whole loss,
+    while its image losses (0.150, the rig held) were far below a fit's (~0.23): the weight kept
+    the fit from refining the heuristic rig. At 1 (with `propagate_reach`), five horse runs:
+    IoU 0.871-0.888 (mean 0.880, against 0.868 at 10), PCK mean 0.866 (0.854)."""
     refine_rig: bool = True
     """Optimise joint offsets and skinning temperature."""
     proportions: bool | None = None
@@ -170,7 +189,7 @@ class FitConfig:
         for name in ("resolution", "coarse_resolution", "hypotheses", "restarts"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates"):
+        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates", "propagate_reach"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
         for name in ("lr", "fine_lr"):
@@ -505,6 +524,46 @@ def _search_tail_root(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitC
     return {"offset": best[1], "loss": best[0] / frames, "kept_loss": kept / frames, "hanging_tail": hanging}
 
 
+# Parts whose pose `_propagate_parts` copies between frames (bones, public order): the tail and
+# the back spine it hangs from, and each leg's three bones.
+PROPAGATED_PARTS: tuple[tuple[str, tuple[int, ...]], ...] = (
+    ("tail", (4, 5, 6, 7)),
+    ("front_left", (8, 9, 10)),
+    ("back_left", (11, 12, 13)),
+    ("back_right", (14, 15, 16)),
+    ("front_right", (17, 18, 19)),
+)
+_PROPAGATE_SPP = 4  # few candidates: afford the smoother image (1 sample per pixel biases long silhouettes)
+
+
+@torch.no_grad()
+def _propagate_parts(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitConfig, shade: bool, seed: int) -> dict:
+    """Per part of `PROPAGATED_PARTS` in turn, score in every frame t the part's raw angles from
+    frames t - reach .. t + reach (the current pose among them; every other bone held) and choose
+    one per frame over the clip (`smooth_choice`). The grid searches only move chosen angles on a
+    grid; this move carries a whole part (twist included) from frames that got it right into the
+    few that did not. Returns, per part, how many frames changed."""
+    frames = model.articulation.shape[0]
+    reach = min(cfg.propagate_reach, frames - 1)
+    offsets = [0] + [o for k in range(1, reach + 1) for o in (-k, k)]
+    index = torch.arange(frames)
+    changed = {}
+    for name, bones in PROPAGATED_PARTS:
+        current = model.articulation.detach()
+        sources = [(index + o).clamp(0, frames - 1) for o in offsets]  # frame whose part each candidate takes
+        candidates = current.expand(len(offsets), *current.shape).clone()  # [C, T, 20, 3]
+        for c, source in enumerate(sources):
+            candidates[c][:, list(bones)] = current[source][:, list(bones)]
+        costs = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, spp=_PROPAGATE_SPP)  # [C, T]
+        for c, source in enumerate(sources[1:], start=1):
+            costs[c, source == index] = math.inf  # clamped at the clip's ends: a copy of the current pose
+        values = model.to_angles(candidates)[:, :, list(bones)].flatten(2)  # [C, T, 3 * bones]
+        choice = smooth_choice(costs, values, cfg.search_smoothness)
+        model.articulation.copy_(candidates[choice, index])
+        changed[name] = int((choice > 0).sum())
+    return changed
+
+
 class _PhaseClock:
     """Adds the seconds since the previous lap to `into[phase]` (the fit log's time per phase)."""
 
@@ -646,7 +705,7 @@ def _search_widths(cfg: FitConfig) -> tuple[int, int, int]:
 def _run_length(cfg: FitConfig) -> int:
     """Adam steps of one run of the schedule (the progress bar's unit)."""
     keep, per_heading, finalist_count = _search_widths(cfg)
-    return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + cfg.fine_steps + cfg.polish_steps
+    return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + (finalist_count if cfg.finish_finalists else 1) * (cfg.fine_steps + cfg.polish_steps)
 
 
 @dataclass
@@ -697,7 +756,7 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
             model.albedo_raw.copy_(_initial_albedo(fine))
         return model
 
-    log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "seconds": {}}
+    log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "seconds": {}}
     clock = _PhaseClock(log["seconds"])
 
     def searched(phase: str) -> None:
@@ -738,9 +797,21 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
                     log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "motion": len(log["library_poses"]) - 1, "loss": loss})
                     tried.append((loss, len(tried), candidate))
         finalists = [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
+    def finish(candidate: _ClipModel, moves: dict) -> None:
+        """The fine stage at full resolution, then the optional polish."""
+        params = _stage_params(candidate, True, shade, cfg, lr=cfg.fine_lr)
+        steps.run(candidate, params, cfg.fine_steps, fine, True, shade)
+        clock.lap("fine")
+        if cfg.polish_steps > 0:
+            if cfg.bone_search:
+                moves["bone_search"].append(_search_bones(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 19))
+                searched("bone_search")
+            steps.run(candidate, params, cfg.polish_steps, fine, True, shade)  # the fine stage's groups (each run starts a new Adam)
+            clock.lap("polish")
+
     finished = []
     for rank, candidate in enumerate(finalists):
-        moves = {"tail_root": [], "bone_search": [], "leg_swaps": []}
+        moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": []}
         params = _stage_params(candidate, True, shade, cfg)
         half = cfg.coarse_steps // 2
         for stage_steps in (half, cfg.coarse_steps - half):
@@ -755,21 +826,19 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
             if cfg.leg_swaps:
                 moves["leg_swaps"].append(_swap_legs_where_better(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 7))
                 searched("leg_swaps")
+            if cfg.propagate_reach > 0:
+                moves["propagated"].append(_propagate_parts(candidate, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 23))
+                searched("propagate")
+        if cfg.finish_finalists:
+            finish(candidate, moves)
         loss = problem.score(candidate, cfg, cfg.seed * 100003 + 17)  # every finalist by the same render
         finished.append((loss, rank, candidate, moves))
         log["finalists"].append({"candidate_rank": rank, "loss": loss})
     _, chosen, model, moves = min(finished, key=lambda item: item[:2])
-    log.update(moves)  # the searches' choices of the finalist that goes on
+    if not cfg.finish_finalists:
+        finish(model, moves)
+    log.update(moves)  # the searches' choices of the finalist that was written
     log["finalist"] = chosen
-    params = _stage_params(model, True, shade, cfg, lr=cfg.fine_lr)
-    steps.run(model, params, cfg.fine_steps, fine, True, shade)
-    clock.lap("fine")
-    if cfg.polish_steps > 0:
-        if cfg.bone_search:
-            log["bone_search"].append(_search_bones(model, rest, faces, w2c, fov, fine, cfg, shade, cfg.seed * 100003 + 19))
-            searched("bone_search")
-        steps.run(model, params, cfg.polish_steps, fine, True, shade)  # the fine stage's groups (each run starts a new Adam)
-        clock.lap("polish")
     return model, log
 
 
