@@ -5,12 +5,13 @@ as the CLI (a subprocess) given the horse's rest mesh; the scores come from `pos
 `meshes/` alone (`ponymitsuba.fit_score`: exact triangle-union silhouettes and the ground
 truth's 20 landmark vertices), never from the fitting code. The oracle beside it is the 3D
 least-squares rig fit with known correspondence (rig refinement on), written in the same
-format and scored the same way. Run with -s to see the figures. Slow (about 6 minutes).
+format and scored the same way. Run with -s to see the figures. Slow (about 8 minutes).
 
-Issue 5 asks for mask IoU >= 0.85 and PCK@0.1 >= 0.85 in under 10 minutes; the fit reaches that
-in some runs but not all (README, "Fitting a clip": runs differ because Mitsuba's multi-threaded
-gradient sums are not bitwise reproducible and the greedy searches amplify the difference), so
-the asserts below guard the range measured today, and the time limit, against regressions.
+Issue 5 asks for mask IoU >= 0.85 and PCK@0.1 >= 0.85 in under 10 minutes; the fit reached that
+in every run of this version (README, "Fitting a clip"), but runs differ (Mitsuba's
+multi-threaded gradient sums are not bitwise reproducible and the greedy searches amplify the
+difference), so the asserts below guard the range measured with a margin, and the time limit,
+against regressions; the printed line says whether the issue's target was met.
 """
 
 import json
@@ -71,6 +72,7 @@ def test_fit_from_masks_and_shading(gallop):
     print(f"\nfit: mask IoU {scores['mask_iou']:.3f}, PCK@0.1 {scores['pck@0.1']:.3f}, {seconds:.0f} s")
     assert len(list((root / "fit" / "overlays").glob("*.png"))) == 10 and (root / "fit" / "overlays.mp4").stat().st_size > 0
     print(f"issue 5 acceptance (IoU and PCK >= 0.85, < 600 s): {'met' if scores['mask_iou'] >= 0.85 and scores['pck@0.1'] >= 0.85 and seconds < 600 else 'not met'}")
-    # Measured with 2 library motions and 3 coarse candidates: README clip 0.851-0.891 and 0.820-0.910 (5 runs); this clip 0.887, 0.938.
-    assert scores["mask_iou"] > 0.84 and scores["pck@0.1"] > 0.75
+    # Measured with every finalist finished, rig weight 1 and propagation: README clip 0.886-0.898 and 0.871-0.955
+    # (4 runs); this clip 0.884, 0.888 (the previous version: 0.851-0.891 / 0.820-0.910; 0.887 / 0.938 here).
+    assert scores["mask_iou"] > 0.86 and scores["pck@0.1"] > 0.80
     assert seconds < 600.0
