@@ -23,10 +23,10 @@ Schedule, and why:
    occlusion order and shading separate the twins);
 3. the `coarse_candidates` lowest-loss candidates' coarse fits (with the discrete moves
    halfway and at the end: tail pivot, bone grid search, leg exchange, propagation of parts
-   between frames); the lowest loss then goes on to the fine fit at full resolution and a
-   lower learning rate (`fine_lr`), or with `finish_finalists` every finalist gets the fine
-   fit and the lowest loss after it is written. The start decides the basin, and the loss
-   after the searches tells good basins from bad ones, so several starts go this far;
+   between frames), then each one's fine fit at full resolution and a lower learning rate
+   (`fine_lr`); the lowest loss after it is written (`finish_finalists`; off: only the lowest
+   loss after the coarse stage is finished). The start decides the basin, and the loss after
+   the fine fit tells good basins from bad ones best, so several starts go this far;
 4. optionally, a last bone search from the fine fit's settled pose and a polish (`polish_steps`).
 
 `restarts` runs the whole schedule that many times with other seeds and
@@ -135,10 +135,10 @@ class FitConfig:
     """Run the fine stage (and polish) on every finalist and write the one with the lowest loss
     after it; off: only the finalist with the lowest loss at the end of the coarse stage gets
     it. The fine stage then runs `coarse_candidates` times (about 60 s more on the horse clip),
-    but the loss after it tells the basins apart far better: on two horse runs the finished
-    finalists scored 0.292 / 0.339 / 0.198 and 0.268 / 0.220 / 0.347, the lowest being the
-    best by PCK each time (0.955 and 0.938, the others 0.736-0.815), and in the first the
-    coarse-stage choice would have taken another."""
+    but the loss after it tells the basins apart far better: in four horse runs the lowest
+    loss of the finished finalists (0.198-0.227 against 0.268-0.347) had the best IoU each
+    time and the best PCK or one within 0.006 of it (0.871-0.955; the others 0.736-0.899),
+    and in three of them the coarse-stage choice had taken another finalist."""
     lr: float = 0.03
     """Adam learning rate (radians / mesh units / raw values) of the search and the coarse stage."""
     fine_lr: float = 0.01
@@ -797,6 +797,7 @@ def _fit_once(problem: _Problem, cfg: FitConfig, bar) -> tuple[_ClipModel, dict]
                     log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "motion": len(log["library_poses"]) - 1, "loss": loss})
                     tried.append((loss, len(tried), candidate))
         finalists = [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
+
     def finish(candidate: _ClipModel, moves: dict) -> None:
         """The fine stage at full resolution, then the optional polish."""
         params = _stage_params(candidate, True, shade, cfg, lr=cfg.fine_lr)
