@@ -542,7 +542,7 @@ def _propagate_parts(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitCo
     frames t - reach .. t + reach (the current pose among them; every other bone held) and choose
     one per frame over the clip (`smooth_choice`). The grid searches only move chosen angles on a
     grid; this move carries a whole part (twist included) from frames that got it right into the
-    few that did not. Returns, per part, how many frames changed."""
+    few that did not. Returns, per part, how many frames took another frame's angles."""
     frames = model.articulation.shape[0]
     reach = min(cfg.propagate_reach, frames - 1)
     offsets = [0] + [o for k in range(1, reach + 1) for o in (-k, k)]
