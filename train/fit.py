@@ -135,10 +135,10 @@ class FitConfig:
     """Run the fine stage (and polish) on every finalist and write the one with the lowest loss
     after it; off: only the finalist with the lowest loss at the end of the coarse stage gets
     it. The fine stage then runs `coarse_candidates` times (about 60 s more on the horse clip),
-    but the loss after it tells the basins apart far better: in four horse runs the lowest
-    loss of the finished finalists (0.198-0.227 against 0.268-0.347) had the best IoU each
-    time and the best PCK or one within 0.006 of it (0.871-0.955; the others 0.736-0.899),
-    and in three of them the coarse-stage choice had taken another finalist."""
+    but the loss after it tells the basins apart far better: in five horse runs the lowest
+    loss of the finished finalists had the best IoU each time and the best PCK or one within
+    0.006 of it (0.854-0.955; the others 0.680-0.899), and in three of the first four the
+    coarse-stage choice had taken another finalist."""
     lr: float = 0.03
     """Adam learning rate (radians / mesh units / raw values) of the search and the coarse stage."""
     fine_lr: float = 0.01
