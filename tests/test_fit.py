@@ -145,17 +145,29 @@ def test_mirrored_legs_pose_the_mirror_image():
     assert torch.allclose(only_front[back], posed[back], atol=1e-6) and not torch.allclose(only_front, posed)
 
 
+def _mask_targets(alpha):
+    """Fit targets [T, R, R] from rendered alpha: the thresholded masks, both distance transforms
+    (as `_targets` reads them from a clip), no colour."""
+    import torch
+
+    from ponymitsuba.losses import exterior_distance_transform, interior_distance_transform
+    from ponymitsuba.train.fit import _Targets
+
+    masks = (alpha > 0.5).float()
+    dts = torch.stack([exterior_distance_transform(masks), interior_distance_transform(masks)], 1)  # [T, 2, R, R]
+    return _Targets(masks, dts, torch.zeros(*masks.shape, 3), masks.shape[-1])
+
+
 def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
     """A front leg swung forward in the target, straight in the fit: the per-frame grid search
     (`_search_bones`) puts it back where the target has it, scored by the mask losses alone."""
     import math
 
     import torch
-    from scipy.ndimage import distance_transform_edt
 
     from ponymitsuba.instance import builtin_instance
     from ponymitsuba.scenes.camera import Camera
-    from ponymitsuba.train.fit import _ClipModel, _render, _search_bones, _Targets
+    from ponymitsuba.train.fit import _ClipModel, _render, _search_bones
 
     resolution, frames = 64, 2
     instance = builtin_instance(0, skinning="public")
@@ -169,9 +181,7 @@ def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
         truth[:, 10, 0] = math.radians(-35.0)  # front left hip, a value on the search grid
         truth[:, 9, 0] = math.radians(25.0)  # its knee
         target = _render(model, model.vertices(rest, rotations=truth), faces, w2c, 25.0, resolution, False, seed=1)[..., 3]
-    masks = (target > 0.5).float()
-    dts = torch.tensor(np.stack([np.stack([distance_transform_edt(m == 0), distance_transform_edt(m > 0)]) for m in masks.numpy()]) / resolution, dtype=torch.float32)
-    targets = _Targets(masks, dts, torch.zeros(frames, resolution, resolution, 3), resolution)
+    targets = _mask_targets(target)
 
     changed = _search_bones(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
 
@@ -189,11 +199,10 @@ def test_propagation_carries_a_part_from_the_frames_that_found_it_into_one_that_
     import math
 
     import torch
-    from scipy.ndimage import distance_transform_edt
 
     from ponymitsuba.instance import builtin_instance
     from ponymitsuba.scenes.camera import Camera
-    from ponymitsuba.train.fit import _ClipModel, _propagate_parts, _render, _Targets
+    from ponymitsuba.train.fit import _ClipModel, _propagate_parts, _render
 
     resolution, frames, fov, astray = 64, 4, 12.0, 2
     instance = builtin_instance(0, skinning="public")
@@ -211,9 +220,7 @@ def test_propagation_carries_a_part_from_the_frames_that_found_it_into_one_that_
         posed = model.to_raw(truth)
         posed[astray, 8:11] = 0.0  # the leg straight in one frame
         model.articulation.copy_(posed)
-    masks = (target > 0.5).float()
-    dts = torch.tensor(np.stack([np.stack([distance_transform_edt(m == 0), distance_transform_edt(m > 0)]) for m in masks.numpy()]) / resolution, dtype=torch.float32)
-    targets = _Targets(masks, dts, torch.zeros(frames, resolution, resolution, 3), resolution)
+    targets = _mask_targets(target)
 
     changed = _propagate_parts(model, rest, faces, w2c, fov, targets, cfg, False, seed=3)
 
@@ -233,11 +240,10 @@ def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():
     import math
 
     import torch
-    from scipy.ndimage import distance_transform_edt
 
     from ponymitsuba.instance import builtin_instance
     from ponymitsuba.scenes.camera import Camera
-    from ponymitsuba.train.fit import _TAIL_BONE, _ClipModel, _render, _search_tail_root, _Targets
+    from ponymitsuba.train.fit import _TAIL_BONE, _ClipModel, _render, _search_tail_root
 
     resolution, frames, offset = 96, 2, (0.0, 0.3, -0.1)
     instance = builtin_instance(0, skinning="public")
@@ -254,9 +260,7 @@ def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():
         model.rig.base_joints[joint] += torch.tensor(offset)
         target = _render(model, model.vertices(rest, rotations=truth), faces, w2c, 25.0, resolution, False, seed=1)[..., 3]
         model.rig.base_joints[joint] = heuristic
-    masks = (target > 0.5).float()
-    dts = torch.tensor(np.stack([np.stack([distance_transform_edt(m == 0), distance_transform_edt(m > 0)]) for m in masks.numpy()]) / resolution, dtype=torch.float32)
-    targets = _Targets(masks, dts, torch.zeros(frames, resolution, resolution, 3), resolution)
+    targets = _mask_targets(target)
 
     found = _search_tail_root(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
 

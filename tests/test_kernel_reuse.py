@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from ponymitsuba.bench.train import KernelCounter
-
 from ponymitsuba.instance import builtin_instance
 from ponymitsuba.render import Lights, RenderSettings, render
 from ponymitsuba.rig.rotations import axis_angle_to_matrix

@@ -547,17 +547,17 @@ def _propagate_parts(model, rest, faces, w2c, fov, targets: _Targets, cfg: FitCo
     reach = min(cfg.propagate_reach, frames - 1)
     offsets = [0] + [o for k in range(1, reach + 1) for o in (-k, k)]
     index = torch.arange(frames)
+    sources = torch.stack([(index + o).clamp(0, frames - 1) for o in offsets])  # [C, T] frame whose part each candidate takes
+    clamped = (sources == index) & (torch.arange(len(offsets)) > 0)[:, None]  # at the clip's ends: copies of the current pose
     changed = {}
-    for name, bones in PROPAGATED_PARTS:
+    for name, part in PROPAGATED_PARTS:
+        bones = list(part)
         current = model.articulation.detach()
-        sources = [(index + o).clamp(0, frames - 1) for o in offsets]  # frame whose part each candidate takes
         candidates = current.expand(len(offsets), *current.shape).clone()  # [C, T, 20, 3]
-        for c, source in enumerate(sources):
-            candidates[c][:, list(bones)] = current[source][:, list(bones)]
+        candidates[:, :, bones] = current[sources][:, :, bones]
         costs = _frame_costs(model, rest, faces, w2c, fov, targets, cfg, shade, seed, candidates, spp=_PROPAGATE_SPP)  # [C, T]
-        for c, source in enumerate(sources[1:], start=1):
-            costs[c, source == index] = math.inf  # clamped at the clip's ends: a copy of the current pose
-        values = model.to_angles(candidates)[:, :, list(bones)].flatten(2)  # [C, T, 3 * bones]
+        costs[clamped] = math.inf
+        values = model.to_angles(candidates)[:, :, bones].flatten(2)  # [C, T, 3 * bones]
         choice = smooth_choice(costs, values, cfg.search_smoothness)
         model.articulation.copy_(candidates[choice, index])
         changed[name] = int((choice > 0).sum())
