@@ -242,6 +242,50 @@ def test_nan_gradient_is_caught_too(tmp_path, monkeypatch):
         train(toy_config(), None, tmp_path / "run", show_progress=False)
 
 
+def _nan_gradient_at(monkeypatch, bad_steps):
+    """Patch the toy step so that the steps in `bad_steps` have a finite loss and a NaN gradient."""
+    original = toy.ToyTask.step
+
+    def step(self, model, batch, step, render_seed, want_images):
+        out = original(self, model, batch, step, render_seed, want_images)
+        if step in bad_steps:
+            return StepOutput(loss=out.loss + (out.loss * 0).sqrt(), scalars=out.scalars)
+        return out
+
+    monkeypatch.setattr(toy.ToyTask, "step", step)
+
+
+def test_bad_steps_up_to_max_bad_steps_are_skipped_counted_and_survive_a_resume(tmp_path, monkeypatch):
+    _nan_gradient_at(monkeypatch, {3, 7})
+    run = tmp_path / "run"
+    parameters = {}
+    first = train(toy_config("trainer.steps=5", "trainer.max_bad_steps=2", "trainer.checkpoint_every=1", "trainer.keep_checkpoints=10"),
+                  None, run, show_progress=False)
+    assert first["bad_steps"] == [3] and first["final_step"] == 5
+    for s in (3, 4):
+        parameters[s] = load_checkpoint(run / "checkpoints" / f"step_{s:07d}.pt")["model"]
+    # the skipped step applied no update: the model after step 3 (4 steps done) equals the model after step 2
+    assert all(torch.equal(parameters[3][k], parameters[4][k]) for k in parameters[3])
+    records = read_jsonl(run / "losses.jsonl")
+    assert [r["step"] for r in records] == list(range(5))
+    assert records[3].get("skipped") is True and records[3]["grad_norm"] == "nan"
+    assert all("skipped" not in r for i, r in enumerate(records) if i != 3)
+    # the count is in the checkpoint: a resumed run may skip one more (step 7), and stops at the third (step 9)
+    _nan_gradient_at(monkeypatch, {3, 7, 9})
+    with pytest.raises(NonFiniteLossError, match=r"non-finite gradient at step 9 .*2 earlier step\(s\) were skipped \(trainer.max_bad_steps=2\)"):
+        train(toy_config("trainer.steps=12", "trainer.max_bad_steps=2", "trainer.checkpoint_every=1", "trainer.keep_checkpoints=10"),
+              None, run, resume=True, show_progress=False)
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["bad_steps"] == [3, 7]
+
+
+def test_max_bad_steps_zero_stops_at_the_first_and_negative_is_refused(tmp_path, monkeypatch):
+    _nan_gradient_at(monkeypatch, {1})
+    with pytest.raises(NonFiniteLossError, match=r"non-finite gradient at step 1 \(gradient norm nan"):
+        train(toy_config("trainer.steps=3"), None, tmp_path / "run", show_progress=False)
+    with pytest.raises(InputError, match="trainer.max_bad_steps must be >= 0"):
+        train(toy_config("trainer.max_bad_steps=-1"), None, tmp_path / "run2", show_progress=False)
+
+
 def test_run_folder_of_another_config_is_refused(tmp_path):
     run = tmp_path / "run"
     first = train(toy_config("trainer.steps=2", "trainer.checkpoint_every=1"), None, run, show_progress=False)

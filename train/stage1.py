@@ -627,7 +627,8 @@ def quick_preset() -> Stage1Config:
     (shading), 3 more clips per step train the viewpoint hypotheses through the renderer-free proxy; the small conv
     encoder sees image and mask; predictions are refined by 100 silhouette-chamfer steps (pose, bones, clip scale)."""
     return Stage1Config(
-        trainer=TrainerConfig(steps=1000, lr=1e-3, batch_clips=4, log_every=10, image_every=200, checkpoint_every=250, eval_every=500, seed=0),
+        trainer=TrainerConfig(steps=1000, lr=1e-3, batch_clips=4, log_every=10, image_every=200, checkpoint_every=250, eval_every=500, seed=0,
+                              max_bad_steps=10),
         data=Stage1DataConfig(resolution=128, clip_length=10, heldout_clips=8),
         model=PerFrameModelConfig(
             encoder=EncoderConfig(kind="conv", input="image+mask", feature_dim=64, global_dim=128, conv_channels=[16, 32, 64, 128]),
@@ -648,7 +649,8 @@ def full_preset() -> Stage1Config:
     dino_deitsmall8_pretrain.pth), 640-d bone features (256 local + 256 global + 128 position), 1 clip x 10
     frames per step, the public hypothesis schedule."""
     return Stage1Config(
-        trainer=TrainerConfig(steps=280_000, lr=1e-4, batch_clips=1, log_every=50, image_every=1000, checkpoint_every=5000, eval_every=10_000),
+        trainer=TrainerConfig(steps=280_000, lr=1e-4, batch_clips=1, log_every=50, image_every=1000, checkpoint_every=5000, eval_every=10_000,
+                              max_bad_steps=100),
         data=Stage1DataConfig(resolution=256, clip_length=10, heldout_clips=8),
         model=PerFrameModelConfig(
             encoder=EncoderConfig(kind="dino_vit", vit_arch="vit_small", patch_size=8, feature_dim=256, global_dim=256, freeze=True),

@@ -68,6 +68,10 @@ class TrainerConfig:
     num_workers: int = 0
     """Data-loader worker processes."""
 
+    max_bad_steps: int = 0
+    """Steps whose loss or gradient is NaN or infinite that are skipped (no update; counted in losses.jsonl,
+    TensorBoard `train/bad_steps` and summary.json) before the run stops with `NonFiniteLossError`; 0: stop at the first."""
+
 
 @dataclass
 class ExperimentConfig:

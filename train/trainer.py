@@ -13,9 +13,11 @@ config and runs `config.trainer.steps` optimiser steps. What it guarantees:
   steps, at the end, and on Ctrl-C / SIGTERM, atomically. The first Ctrl-C
   (or a SIGTERM) finishes the current forward pass, saves and exits; a
   second Ctrl-C stops at once without saving.
-- A non-finite loss or gradient stops the run with `NonFiniteLossError`
-  naming the step and the loss terms; no checkpoint is written for it, so the
-  last good one stays.
+- A non-finite loss or gradient skips the step's update (it is logged and
+  counted; the count is checkpointed) while at most `trainer.max_bad_steps`
+  steps were skipped; beyond that it stops the run with `NonFiniteLossError`
+  naming the step and the loss terms; no checkpoint is written for it, so
+  the last good one stays.
 - Logs (rank 0 only): a tqdm bar with the loss, TensorBoard under
   RUN/tensorboard (scalars every `log_every`, the task's images every
   `image_every`, evaluation every `eval_every` and at the end), and a plain
@@ -215,6 +217,8 @@ def _check_trainer_config(t: TrainerConfig) -> None:
             raise InputError(f"trainer.{name} must be >= 0, got {getattr(t, name)}")
     if t.batch_clips < 1:
         raise InputError(f"trainer.batch_clips must be >= 1, got {t.batch_clips}")
+    if t.max_bad_steps < 0:
+        raise InputError(f"trainer.max_bad_steps must be >= 0, got {t.max_bad_steps}")
     if t.grad_clip is not None and not t.grad_clip > 0:
         raise InputError(f"trainer.grad_clip must be > 0 or null, got {t.grad_clip}")
 
@@ -263,11 +267,13 @@ def _train(config, data_dir, run_dir: Path, resume, overwrite, show_progress, di
 
     start_step = 0
     restored = None
+    bad_steps: list[int] = []
     if resume_from is not None:
         state = ckpt.load_checkpoint(resume_from)
         unwrap(model).load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         start_step = int(state["step"])
+        bad_steps = [int(s) for s in state.get("bad_steps", [])]
         if state.get("world_size") == dist_ctx.world_size:
             restored = state["rng"][dist_ctx.rank]
         elif dist_ctx.is_main:
@@ -292,6 +298,7 @@ def _train(config, data_dir, run_dir: Path, resume, overwrite, show_progress, di
     progress = _progress_bar(t.steps, start_step, config.stage, disable=not (show_progress and dist_ctx.is_main))
     run = _Loop(task, model, optimiser, params, loader, t, run_dir, config_dict, heldout_set, dist_ctx, logs, progress)
     run.last_checkpoint = resume_from
+    run.bad_steps = bad_steps
     try:
         if resume_from is not None and t.eval_every and start_step % t.eval_every == 0 and start_step < t.steps:
             run.evaluate(start_step)  # the killed run's evaluation here was cut from eval.jsonl with its later lines
@@ -312,7 +319,7 @@ def _train(config, data_dir, run_dir: Path, resume, overwrite, show_progress, di
         "steps_per_second": (step - start_step) / seconds if seconds > 0 else 0.0,
         "checkpoint": None if run.last_checkpoint is None else str(run_dir / ckpt.CHECKPOINT_DIR / ckpt.LAST),
         "world_size": dist_ctx.world_size, "rank": dist_ctx.rank, "checksum": checksums[0], "ranks": ranks,
-        "interrupted": interrupted,
+        "interrupted": interrupted, "bad_steps": list(run.bad_steps),
     }
     if dist_ctx.is_main:
         write_text_atomic(run_dir / "ranks.json", json.dumps(ranks, indent=2) + "\n")
@@ -332,6 +339,8 @@ class _Loop:
         self.last_eval: dict[str, float] = {}
         self.evaluated_at: int | None = None
         self.last_loss: float | None = None
+        self.bad_steps: list[int] = []
+        """Steps skipped for a non-finite loss or gradient (this run and the runs it resumed)."""
         self.started = time.perf_counter()
 
     def steps(self, start_step: int, stage: str) -> tuple[int, str | None]:
@@ -352,29 +361,50 @@ class _Loop:
                     raise TypeError(f"the {stage} task's step returned a loss of shape {tuple(loss.shape)}, not a scalar")
                 local_loss = float(loss.detach())
                 nonfinite, stop_now, mean_loss = dist_ctx.step_status(not math.isfinite(local_loss), stop.signal_number is not None, local_loss)
-                if nonfinite:
-                    raise NonFiniteLossError(f"non-finite loss at step {step} (loss {local_loss} on rank {dist_ctx.rank}; "
-                                             f"terms: {_format_terms(output)}); {self._last_good()}")
                 if stop_now:  # this step's update is not applied: the checkpoint holds `step` whole steps
                     self.save(step, rng_before_step)
                     return step, signal.Signals(stop.signal_number).name if stop.signal_number else "a signal on another rank"
                 self.optimiser.zero_grad(set_to_none=True)
+                if nonfinite:
+                    self._bad_step(step, f"non-finite loss at step {step} (loss {local_loss} on rank {dist_ctx.rank}; "
+                                         f"terms: {_format_terms(output)})", output, mean_loss, float("nan"))
+                    continue
                 loss.backward()
-                grad_norm = self._gradient_norm()
+                grad_norm = self._gradient_norm()  # after DDP's all-reduce: every rank sees the same norm
                 if not math.isfinite(grad_norm):
-                    raise NonFiniteLossError(f"non-finite gradient at step {step} (gradient norm {grad_norm}, loss {mean_loss:.6g}; "
-                                             f"terms: {_format_terms(output)}); {self._last_good()}")
+                    self._bad_step(step, f"non-finite gradient at step {step} (gradient norm {grad_norm}, loss {mean_loss:.6g}; "
+                                         f"terms: {_format_terms(output)})", output, mean_loss, grad_norm)
+                    continue
                 self.optimiser.step()
                 done = step + 1
                 self.last_loss = mean_loss
-                self.logs.step(step, mean_loss, grad_norm, output, self.optimiser, t)
+                self.logs.step(step, mean_loss, grad_norm, output, self.optimiser, t, len(self.bad_steps))
                 self.progress.set_postfix(loss=f"{mean_loss:.4g}", refresh=False)
-                self.progress.update(1)
-                if t.eval_every and done % t.eval_every == 0:
-                    self.evaluate(done)
-                if (t.checkpoint_every and done % t.checkpoint_every == 0) or done == t.steps:
-                    self.save(done)
+                self._after_step(done)
         return max(start_step, t.steps), None
+
+    def _after_step(self, done: int) -> None:
+        t = self.t
+        self.progress.update(1)
+        if t.eval_every and done % t.eval_every == 0:
+            self.evaluate(done)
+        if (t.checkpoint_every and done % t.checkpoint_every == 0) or done == t.steps:
+            self.save(done)
+
+    def _bad_step(self, step: int, problem: str, output: StepOutput, loss: float, grad_norm: float) -> None:
+        """Skip `step`'s update (no optimiser step), or stop the run once more than max_bad_steps were skipped."""
+        self.optimiser.zero_grad(set_to_none=True)
+        if len(self.bad_steps) >= self.t.max_bad_steps:
+            skipped = f"; {len(self.bad_steps)} earlier step(s) were skipped (trainer.max_bad_steps={self.t.max_bad_steps})" if self.bad_steps else ""
+            raise NonFiniteLossError(f"{problem}{skipped}; {self._last_good()}")
+        self.bad_steps.append(step)
+        if self.dist.is_main:
+            from tqdm import tqdm
+
+            tqdm.write(f"train: skipped the update of step {step}, {problem} "
+                       f"({len(self.bad_steps)} of at most trainer.max_bad_steps={self.t.max_bad_steps})")
+        self.logs.step(step, loss, grad_norm, output, self.optimiser, self.t, len(self.bad_steps), skipped=True)
+        self._after_step(step + 1)
 
     def _gradient_norm(self) -> float:
         """The global gradient norm, after clipping it to trainer.grad_clip when that is set."""
@@ -389,6 +419,7 @@ class _Loop:
             self.last_checkpoint = ckpt.save_checkpoint(self.run_dir, {
                 "step": steps_done, "model": unwrap(self.model).state_dict(), "optimiser": self.optimiser.state_dict(),
                 "rng": rng_states, "world_size": self.dist.world_size, "config": self.config_dict,
+                "bad_steps": list(self.bad_steps),
             }, self.t.keep_checkpoints)
         else:
             self.last_checkpoint = self.run_dir / ckpt.CHECKPOINT_DIR / ckpt.step_file_name(steps_done)
@@ -433,6 +464,11 @@ def _wait_for_a_later_second(folder: Path) -> None:
         time.sleep(0.05)
 
 
+def _json_number(value: float) -> float | str:
+    """A float for JSON: NaN and infinities as the strings "nan", "inf", "-inf" (strict JSON has no such numbers)."""
+    return value if math.isfinite(value) else str(value)
+
+
 class _RunLogs:
     """losses.jsonl, eval.jsonl and TensorBoard of rank 0 (nothing on the other ranks)."""
 
@@ -451,11 +487,20 @@ class _RunLogs:
         # purge_step: TensorBoard drops the events a killed run wrote past the checkpoint.
         self.writer = SummaryWriter(str(folder), purge_step=start_step if resumed else None)
 
-    def step(self, step: int, loss: float, grad_norm: float, output: StepOutput, optimiser, t: TrainerConfig) -> None:
+    def step(self, step: int, loss: float, grad_norm: float, output: StepOutput, optimiser, t: TrainerConfig,
+             bad_steps: int = 0, skipped: bool = False) -> None:
         if not self.enabled:
             return
         scalars = {k: float(v) for k, v in output.scalars.items()}
-        self.losses.write({"step": step, "loss": loss, "grad_norm": grad_norm, "scalars": scalars})
+        record = {"step": step, "loss": _json_number(loss), "grad_norm": _json_number(grad_norm),
+                  "scalars": {k: _json_number(v) for k, v in scalars.items()}}
+        if skipped:  # the update was not applied (non-finite loss or gradient)
+            record["skipped"] = True
+        self.losses.write(record)
+        if bad_steps or skipped:
+            self.writer.add_scalar("train/bad_steps", bad_steps, step)
+        if skipped:
+            return
         if t.log_every and step % t.log_every == 0:
             self.writer.add_scalar("train/loss", loss, step)
             self.writer.add_scalar("train/grad_norm", grad_norm, step)
