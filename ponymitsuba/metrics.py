@@ -1,9 +1,13 @@
-"""Evaluation metrics (SPEC section 7): mask IoU, PCK and Motion Chamfer Distance.
+"""Evaluation metrics (SPEC section 7): mask IoU, PCK, Motion Chamfer Distance
+and motion statistics (strength, diversity, foot skating, ground penetration,
+left/right leg swaps).
 
 Every function takes numpy arrays, torch tensors (converted with
 ``np.asarray(t.detach().cpu())``) or nested sequences, and returns plain
 Python floats (or a numpy array for :func:`pck_per_keypoint`).  Bad shapes or
-inputs raise :class:`ponymitsuba.errors.InputError`.
+inputs raise :class:`ponymitsuba.errors.InputError`; the motion statistics
+below also raise it on NaN / inf (:func:`leg_swap_rate`: anywhere in ``pred``,
+and in the visible ``target`` keypoints; invisible ones may be NaN).
 
 Exact definitions implemented
 -----------------------------
@@ -40,6 +44,58 @@ Motion Chamfer Distance (MCD)
     4. ``MCD(G, R) = 0.5 * (mean_{g in G} min_{r in R} d(g, r)
        + mean_{r in R} min_{g in G} d(r, g))``, where G and R are the sets of
        pieces of the generated and reference motions.
+
+    :func:`normalise_motion`, :func:`motion_distance` and the MCD take 2D
+    keypoints only (``D = 2``); :func:`motion_diversity` applies the same
+    normalisation and distance, with the same formulas, to ``D = 2`` or 3.
+
+Motion strength
+    :func:`motion_strength` of a motion ``(K, J, D)``, ``D`` = 2 or 3:
+    ``mean_{t=1..K-1, j} ||x_{t,j} - x_{t-1,j}||_2 / box``, where ``box`` is
+    the given ``box_size`` or, when None, the largest side of the motion's
+    axis-aligned bounding box over all frames and keypoints
+    (``max_d (max_{t,j} x_{t,j,d} - min_{t,j} x_{t,j,d})``).  A motion of one
+    frame (``K = 1``) gives 0.0, and so does a motion whose automatic box is 0
+    (every keypoint at one point in every frame, so it does not move).
+
+Motion diversity
+    :func:`motion_diversity` of N >= 2 motions of one shape ``(K, J, D)``:
+    the mean over the ``N (N - 1) / 2`` unordered pairs ``i < j`` of
+    ``d(M_i, M_j)`` (the normalised distance of :func:`motion_distance`).
+    N identical motions give 0.0.
+
+Foot contact and foot skating
+    Feet are ``(K, F, 3)``: F foot points over K frames; ``up_axis`` (0, 1 or
+    2, default 1 = y) is the vertical axis, the two others are horizontal.
+    ``ground`` defaults to the minimum of the up coordinate over all frames
+    and feet; ``contact_height`` defaults to 0.05 times the largest side of
+    the feet's axis-aligned bounding box over the whole motion (all three
+    axes, all frames and feet).  :func:`foot_contacts` marks foot ``f`` in
+    contact in frame ``t`` when ``x_{t,f,up} - ground <= contact_height``
+    (inclusive; a foot below the ground is in contact).
+    :func:`foot_skating` is the mean, over the pairs ``(t, f)`` with
+    ``t = 1..K-1`` and foot ``f`` in contact in both frames ``t - 1`` and
+    ``t``, of the horizontal displacement ``||h(x_{t,f}) - h(x_{t-1,f})||_2``
+    (``h`` drops the up coordinate), in the input's units (not normalised);
+    0.0 when no such pair exists (including ``K = 1``).
+
+Ground penetration
+    :func:`ground_penetration` of points ``(K, P, 3)`` against a fixed
+    ``ground`` height (default 0.0): ``mean_t max_p max(0, ground -
+    x_{t,p,up})``, in the input's units.
+
+Leg swap rate
+    :func:`leg_swap_rate`: per frame t, ``PCK_t(pred)`` is PCK@alpha (as
+    above, same normaliser) over that frame's visible keypoints, and
+    ``PCK_t(pred[:, swap])`` the same with the prediction's keypoints
+    permuted (keypoint j of the swapped prediction is ``pred[t, swap[j]]``).
+    The rate is the share, among the frames with at least one visible
+    keypoint, of frames where ``PCK_t(pred[:, swap]) > PCK_t(pred)``
+    (strictly); 0.0 when no frame has a visible keypoint.  ``swap`` must be a
+    permutation of ``range(J)``.  The constants :data:`JOINT_LEFT_RIGHT_SWAP`
+    (21 skeleton joints), :data:`LANDMARK_LEFT_RIGHT_SWAP` (20 mesh
+    landmarks, from their names) and :data:`JOINT_FEET` (the 4 foot joints)
+    give the project's layouts.
 """
 
 from __future__ import annotations
@@ -49,6 +105,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ponymitsuba.errors import InputError
+from ponymitsuba.mesh.landmarks import NAMES as _LANDMARK_NAMES
 
 __all__ = [
     "mask_iou",
@@ -59,6 +116,15 @@ __all__ = [
     "motion_distance",
     "cut_motion",
     "motion_chamfer_distance",
+    "motion_strength",
+    "motion_diversity",
+    "foot_contacts",
+    "foot_skating",
+    "ground_penetration",
+    "leg_swap_rate",
+    "JOINT_LEFT_RIGHT_SWAP",
+    "JOINT_FEET",
+    "LANDMARK_LEFT_RIGHT_SWAP",
 ]
 
 
@@ -226,10 +292,15 @@ def normalise_motion(m: Any) -> np.ndarray:
     """
     a = _to_numpy(m).astype(np.float64)
     _check_motion(a, "normalise_motion")
-    c = a - a.mean(axis=1, keepdims=True)
-    rms = np.sqrt(np.mean(np.sum(c * c, axis=-1), axis=1))  # (K,)
+    return _normalise(a)
+
+
+def _normalise(a: np.ndarray) -> np.ndarray:
+    """:func:`normalise_motion` of a checked float motion ``(..., K, J, D)``, any D."""
+    c = a - a.mean(axis=-2, keepdims=True)
+    rms = np.sqrt(np.mean(np.sum(c * c, axis=-1), axis=-1))  # (..., K)
     scale = np.where(rms > 0, rms, 1.0)
-    return c / scale[:, None, None]
+    return c / scale[..., None, None]
 
 
 def motion_distance(a: Any, b: Any) -> float:
@@ -300,3 +371,302 @@ def motion_chamfer_distance(generated: Any, reference: Any, piece: int | None = 
     R = np.stack(r)
     D = np.linalg.norm(G[:, None] - R[None, :], axis=-1).mean(axis=(2, 3))  # (Mg, Mr)
     return float(0.5 * (D.min(axis=1).mean() + D.min(axis=0).mean()))
+
+
+# --------------------------------------------------------------------------
+# Motion statistics: strength, diversity, foot skating, ground penetration
+# --------------------------------------------------------------------------
+
+
+def _finite_array(x: Any, name: str, what: str) -> np.ndarray:
+    """``x`` as float64; InputError when it is not numeric or holds NaN / inf."""
+    try:
+        a = _to_numpy(x).astype(np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: {what} is not a numeric array ({exc})") from None
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{name}: {what} contains NaN or infinite values")
+    return a
+
+
+def _finite_scalar(x: Any, name: str, what: str) -> float:
+    a = _to_numpy(x)
+    if a.ndim != 0 or a.dtype == np.bool_:
+        raise InputError(f"{name}: {what} must be a number, got {x!r}")
+    try:
+        v = float(a)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: {what} must be a number, got {x!r}") from None
+    if not np.isfinite(v):
+        raise InputError(f"{name}: {what} must be finite, got {v}")
+    return v
+
+
+def _check_kjd(a: np.ndarray, name: str, dims: tuple[int, ...], what: str = "motion") -> None:
+    if a.ndim != 3 or a.shape[-1] not in dims or a.shape[0] == 0 or a.shape[1] == 0:
+        d = " or ".join(str(x) for x in dims)
+        raise InputError(f"{name}: expected a {what} (K, J, {d}) with K, J > 0, got {a.shape}")
+
+
+def motion_strength(keypoints: Any, box_size: float | None = None) -> float:
+    """How much a motion moves: mean per-frame keypoint displacement / box size.
+
+    Args:
+        keypoints: ``(K, J, D)`` with ``D`` = 2 or 3.
+        box_size: the normaliser (> 0); None: the largest side of the motion's
+            axis-aligned bounding box over all frames and keypoints.
+
+    Returns:
+        ``mean_{t=1..K-1, j} ||x_t,j - x_t-1,j|| / box``; 0.0 for ``K = 1`` or
+        when the automatic box is 0 (nothing moves).
+
+    Raises:
+        InputError: bad shape, NaN / inf, or a non-positive ``box_size``.
+    """
+    a = _finite_array(keypoints, "motion_strength", "keypoints")
+    _check_kjd(a, "motion_strength", (2, 3))
+    if box_size is None:
+        box = float(np.max(a.max(axis=(0, 1)) - a.min(axis=(0, 1))))
+    else:
+        box = _finite_scalar(box_size, "motion_strength", "box_size")
+        if box <= 0:
+            raise InputError(f"motion_strength: box_size must be positive, got {box}")
+    if a.shape[0] < 2 or box == 0.0:
+        return 0.0
+    step = np.linalg.norm(a[1:] - a[:-1], axis=-1)  # (K-1, J)
+    return float(step.mean() / box)
+
+
+def motion_diversity(motions: Any) -> float:
+    """Mean normalised distance over the unordered pairs of N >= 2 motions.
+
+    Args:
+        motions: ``(N, K, J, D)`` or a list of N ``(K, J, D)`` motions of one
+            shape, ``D`` = 2 or 3.
+
+    Returns:
+        ``mean_{i<j} d(M_i, M_j)`` with ``d`` as in :func:`motion_distance`
+        (per-frame centring and RMS-radius scaling, mean keypoint L2 distance).
+
+    Raises:
+        InputError: N < 2, shapes differ or are not motions, NaN / inf.
+    """
+    name = "motion_diversity"
+    if isinstance(motions, (list, tuple)):
+        items = [_finite_array(m, name, f"motion {i}") for i, m in enumerate(motions)]
+        for i, m in enumerate(items):
+            _check_kjd(m, name, (2, 3), f"motion {i}")
+        shapes = {m.shape for m in items}
+        if len(shapes) > 1:
+            raise InputError(f"{name}: motions of different shapes {sorted(shapes)}")
+        if len(items) < 2:
+            raise InputError(f"{name}: needs at least 2 motions, got {len(items)}")
+        arr = np.stack(items)
+    else:
+        arr = _finite_array(motions, name, "motions")
+        if arr.ndim != 4:
+            raise InputError(
+                f"{name}: expected a list of (K, J, D) or an (N, K, J, D) array, got {arr.shape}"
+            )
+        if arr.shape[0] < 2:
+            raise InputError(f"{name}: needs at least 2 motions, got {arr.shape[0]}")
+        _check_kjd(arr[0], name, (2, 3))
+    n = arr.shape[0]
+    nm = _normalise(arr)  # (N, K, J, D)
+    i, j = np.triu_indices(n, k=1)
+    d = np.linalg.norm(nm[i] - nm[j], axis=-1).mean(axis=(1, 2))  # (N(N-1)/2,)
+    return float(d.mean())
+
+
+def _check_up_axis(up_axis: Any, name: str) -> int:
+    is_int = isinstance(up_axis, (int, np.integer)) and not isinstance(up_axis, (bool, np.bool_))
+    if not is_int or not 0 <= up_axis <= 2:
+        raise InputError(f"{name}: up_axis must be 0, 1 or 2, got {up_axis!r}")
+    return int(up_axis)
+
+
+def _contacts(
+    feet: Any, up_axis: int, contact_height: float | None, ground: float | None, name: str
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Checked feet ``(K, F, 3)``, contact array ``(K, F)`` and the up axis."""
+    up = _check_up_axis(up_axis, name)
+    a = _finite_array(feet, name, "feet")
+    _check_kjd(a, name, (3,), "feet array")
+    g = float(a[..., up].min()) if ground is None else _finite_scalar(ground, name, "ground")
+    if contact_height is None:
+        h = 0.05 * float(np.max(a.max(axis=(0, 1)) - a.min(axis=(0, 1))))
+    else:
+        h = _finite_scalar(contact_height, name, "contact_height")
+        if h < 0:
+            raise InputError(f"{name}: contact_height must be >= 0, got {h}")
+    return a, (a[..., up] - g) <= h, up
+
+
+def foot_contacts(
+    feet: Any, up_axis: int = 1, contact_height: float | None = None, ground: float | None = None
+) -> np.ndarray:
+    """Boolean ``(K, F)``: foot f touches the ground in frame t.
+
+    Contact is ``x[t, f, up_axis] - ground <= contact_height``; ``ground``
+    None is the lowest up coordinate over all frames and feet,
+    ``contact_height`` None is 0.05 times the largest side of the feet's
+    bounding box over the whole motion.  ``contacts.mean()`` is the contact
+    share.
+
+    Raises:
+        InputError: feet not ``(K, F, 3)``, NaN / inf, bad ``up_axis``, or a
+            negative ``contact_height``.
+    """
+    return _contacts(feet, up_axis, contact_height, ground, "foot_contacts")[1]
+
+
+def foot_skating(
+    feet: Any, up_axis: int = 1, contact_height: float | None = None, ground: float | None = None
+) -> float:
+    """Mean horizontal slide of feet that stay in contact from one frame to the next.
+
+    Over the pairs ``(t, f)``, ``t = 1..K-1``, with foot f in contact (see
+    :func:`foot_contacts`, same arguments) in frames t-1 and t: the mean of
+    the displacement's norm over the two non-up axes, in the input's units.
+    0.0 when there is no such pair (also for ``K = 1``).
+
+    Raises:
+        InputError: as :func:`foot_contacts`.
+    """
+    a, c, up = _contacts(feet, up_axis, contact_height, ground, "foot_skating")
+    both = c[1:] & c[:-1]  # (K-1, F)
+    if not np.any(both):
+        return 0.0
+    horiz = [ax for ax in range(3) if ax != up]
+    step = np.linalg.norm((a[1:] - a[:-1])[..., horiz], axis=-1)  # (K-1, F)
+    return float(step[both].mean())
+
+
+def ground_penetration(points: Any, up_axis: int = 1, ground: float = 0.0) -> float:
+    """Mean over frames of the deepest penetration below a fixed ground.
+
+    ``mean_t max_p max(0, ground - x[t, p, up_axis])`` for points ``(K, P, 3)``.
+
+    Raises:
+        InputError: points not ``(K, P, 3)``, NaN / inf, bad ``up_axis`` or ground.
+    """
+    name = "ground_penetration"
+    up = _check_up_axis(up_axis, name)
+    a = _finite_array(points, name, "points")
+    _check_kjd(a, name, (3,), "points array")
+    g = _finite_scalar(ground, name, "ground")
+    depth = np.maximum(0.0, g - a[..., up]).max(axis=1)  # (K,)
+    return float(depth.mean())
+
+
+# --------------------------------------------------------------------------
+# Left / right leg swaps
+# --------------------------------------------------------------------------
+
+
+def _check_permutation(swap: Any, n: int, name: str) -> np.ndarray:
+    s = _to_numpy(swap)
+    if s.ndim != 1 or s.shape[0] != n:
+        raise InputError(f"{name}: swap must be a permutation of range({n}), got shape {s.shape}")
+    if s.dtype == np.bool_ or not (
+        np.issubdtype(s.dtype, np.integer)
+        or (
+            np.issubdtype(s.dtype, np.floating)
+            and np.all(np.isfinite(s))
+            and np.all(s == np.round(s))
+        )
+    ):
+        raise InputError(f"{name}: swap must hold integer indices, got dtype {s.dtype}")
+    s = s.astype(np.int64)
+    if not np.array_equal(np.sort(s), np.arange(n)):
+        raise InputError(f"{name}: swap is not a permutation of range({n}): {s.tolist()}")
+    return s
+
+
+def leg_swap_rate(
+    pred: Any, target: Any, visible: Any, boxes_or_size: Any, swap: Any, alpha: float = 0.1
+) -> float:
+    """Share of frames whose PCK@alpha rises strictly when ``pred`` is permuted by ``swap``.
+
+    Args:
+        pred, target: keypoints ``(T, J, 2)`` (or ``(J, 2)``, one frame).
+        visible: bool ``(T, J)`` (or ``(J,)``).
+        boxes_or_size: ``[x0, y0, w, h]`` as ``(4,)`` / ``(T, 4)``, or a scalar
+            normaliser, as for :func:`pck`.
+        swap: a permutation of ``range(J)`` exchanging left and right legs,
+            e.g. :data:`JOINT_LEFT_RIGHT_SWAP` or :data:`LANDMARK_LEFT_RIGHT_SWAP`.
+        alpha: PCK threshold.
+
+    Returns:
+        ``#{t : PCK_t(pred[:, swap]) > PCK_t(pred)} / #{t : frame t has a
+        visible keypoint}``; 0.0 when no frame has a visible keypoint.
+
+    Raises:
+        InputError: bad shapes, NaN / inf in ``pred`` or in a visible
+            ``target`` keypoint, non-positive normaliser, ``swap`` not a
+            permutation of ``range(J)``.
+    """
+    name = "leg_swap_rate"
+    p = _to_numpy(pred).astype(np.float64)
+    g = _to_numpy(target).astype(np.float64)
+    v = _to_numpy(visible)
+    if p.shape != g.shape or p.ndim not in (2, 3) or p.shape[-1] != 2:
+        raise InputError(
+            f"{name}: expected pred and target (T, J, 2) of one shape, got {p.shape} and {g.shape}"
+        )
+    if v.shape != p.shape[:-1]:
+        raise InputError(f"{name}: visible has shape {v.shape}, expected {p.shape[:-1]}")
+    if p.ndim == 2:
+        p, g, v = p[None], g[None], v[None]
+    vb = v.astype(bool)
+    if not np.all(np.isfinite(p)):
+        raise InputError(f"{name}: pred contains NaN or infinite values")
+    if not np.all(np.isfinite(g[vb])):
+        raise InputError(f"{name}: a visible target keypoint is NaN or infinite")
+    s = _check_permutation(swap, p.shape[1], name)
+    correct, vb = _pck_correct(p, g, vb, boxes_or_size, alpha)
+    correct_sw, _ = _pck_correct(p[:, s], g, vb, boxes_or_size, alpha)
+    n_vis = vb.sum(axis=1)  # (T,)
+    used = n_vis > 0
+    if not np.any(used):
+        return 0.0
+    # Same denominator per frame, so PCK rises strictly iff the correct count does.
+    rises = correct_sw.sum(axis=1) > correct.sum(axis=1)
+    return float(np.count_nonzero(rises & used)) / float(np.count_nonzero(used))
+
+
+def _swap_legs(pairs: Sequence[tuple[int, int]], n: int) -> tuple[int, ...]:
+    out = list(range(n))
+    for a, b in pairs:
+        out[a], out[b] = b, a
+    return tuple(out)
+
+
+JOINT_FEET: tuple[int, ...] = (9, 12, 15, 18)
+"""The 4 foot joints of the 21-joint skeleton (``9 + 3 l`` for leg l = 0..3)."""
+
+# Skeleton legs l = 0..3: front-left, back-left, back-right, front-right; leg l
+# holds joints 9 + 3 l (foot), 10 + 3 l, 11 + 3 l.  front-left (0) <-> front-right
+# (3), back-left (1) <-> back-right (2); the 9 spine joints map to themselves.
+JOINT_LEFT_RIGHT_SWAP: tuple[int, ...] = _swap_legs(
+    [(9 + 3 * la + k, 9 + 3 * lb + k) for la, lb in ((0, 3), (1, 2)) for k in range(3)], 21
+)
+"""Permutation of the 21 skeleton joints exchanging the left and right legs."""
+
+
+def _landmark_swap(names: Sequence[str]) -> tuple[int, ...]:
+    """Every name with a ``left`` / ``right`` token maps to its twin; others to themselves."""
+    index = {nm: i for i, nm in enumerate(names)}
+    flip = {"left": "right", "right": "left"}
+    out = []
+    for nm in names:
+        twin = "_".join(flip.get(tok, tok) for tok in nm.split("_"))
+        if twin not in index:
+            raise RuntimeError(f"landmark {nm!r} has no left/right twin {twin!r}")
+        out.append(index[twin])
+    return tuple(out)
+
+
+LANDMARK_LEFT_RIGHT_SWAP: tuple[int, ...] = _landmark_swap(_LANDMARK_NAMES)
+"""Permutation of the 20 mesh landmarks (``ponymitsuba.mesh.landmarks.NAMES``)
+pairing each left name with its right twin (legs and ears); others map to themselves."""
