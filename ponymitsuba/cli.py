@@ -125,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--data", default=None, help="the stage's data folder (the toy stage needs none)")
     train.add_argument("--out", default=None, help="run folder: config.json, losses.jsonl, tensorboard/, checkpoints/")
     train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting, e.g. --set trainer.steps=2 (repeatable; VALUE is JSON, else a string)")
+    train.add_argument("--init", default=None, metavar="STAGE1_RUN", help="stage 2: the stage-1 run (folder or checkpoint) to freeze and read (= --set init=PATH)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint (only trainer.steps may change)")
     train.add_argument("--overwrite", action="store_true", help="delete the run in --out and start again")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -266,7 +267,12 @@ def _run_train(args) -> int:
         if not (args.resume and args.out):
             raise InputError("--config is required: a preset name (e.g. toy) or a config.json")
         spec = Path(args.out) / "config.json"
-    config = apply_overrides(load_config(spec), args.set)
+    config = load_config(spec)
+    if args.init is not None:
+        if not hasattr(config, "init"):
+            raise InputError(f"--init: the {config.stage} stage does not start from another run (stage 2 does)")
+        config = apply_overrides(config, [f"init={Path(args.init).resolve()}"])
+    config = apply_overrides(config, args.set)
     if args.print_config:
         print(config_to_json(config), end="")
         return 0

@@ -47,6 +47,8 @@ __all__ = [
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
+CACHE_DIR = "cache"
+"""A task's cache inside the run folder (e.g. stage 2's teacher records); it may be written before config.json."""
 LAST = "last.pt"
 CHECKPOINT_FORMAT = "ponymitsuba-checkpoint-1"
 # Everything a run writes at the top of RUN/ (removed by --overwrite, nothing else is).
@@ -177,7 +179,7 @@ def open_run_dir(run_dir: Path, config: dict, resume: bool, overwrite: bool) -> 
     if not config_file.is_file():
         if resume:
             raise InputError(f"--resume: no training run here (no {CONFIG_FILE})", run_dir)
-        if run_dir.is_dir() and any(run_dir.iterdir()) and not overwrite:
+        if run_dir.is_dir() and any(p.name != CACHE_DIR for p in run_dir.iterdir()) and not overwrite:
             raise InputError("folder is not empty and holds no training run; pass --overwrite to write into it anyway", run_dir)
         return None, overwrite
     if overwrite:

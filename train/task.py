@@ -105,6 +105,9 @@ class StepOutput:
 class TrainTask(abc.ABC):
     """One training stage: its model, its data, and what a step computes."""
 
+    run_dir: Path | None = None
+    """The run folder, set by the trainer before `build_datasets` (a task may keep a cache in RUN/cache)."""
+
     def __init__(self, config: ExperimentConfig):
         self.config = config
 
@@ -163,7 +166,7 @@ def _load_builtin_stages() -> None:
     # Stages register themselves on import; importing here keeps the trainer free of stage imports.
     import importlib
 
-    for module in ("ponymitsuba.train.toy", "ponymitsuba.train.stage1"):
+    for module in ("ponymitsuba.train.toy", "ponymitsuba.train.stage1", "ponymitsuba.train.stage2"):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as err:  # a stage not written yet must not break the others

@@ -255,6 +255,7 @@ def _train(config, data_dir, run_dir: Path, resume, overwrite, show_progress, di
     # Same seed on every rank for building: identical datasets and initial weights.
     seed_everything(t.seed)
     task = task_for(config)
+    task.run_dir = run_dir
     model = task.build_model()
     train_set, heldout_set = task.build_datasets(None if data_dir is None else Path(data_dir))
     if len(train_set) == 0:

@@ -153,7 +153,9 @@ class PerFrameModel(nn.Module):
         object frame), rest_vertices [F, V, 3] / rest_joints [F, J, 3] (the deformed rest mesh and joints of each
         frame's clip),
         offsets [N, V, 3] (shape deformation), light_direction [F, 3],
-        ambient [F], diffuse [F], albedo [F, V, 3].
+        ambient [F], diffuse [F], albedo [F, V, 3],
+        bone_features [F, H, B, D] (what the articulation network reads; the motion VAE reads them too),
+        global_feature [F, G].
         """
         clips, frames_per_clip = images.shape[:2]
         frames = clips * frames_per_clip
@@ -203,4 +205,6 @@ class PerFrameModel(nn.Module):
             "ambient": light.ambient,
             "diffuse": light.diffuse,
             "albedo": self.albedo(glob, rest),
+            "bone_features": features,
+            "global_feature": glob,
         }
