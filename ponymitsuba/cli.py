@@ -10,6 +10,8 @@ Subcommands:
     ponymitsuba fit --data CLIP --out DIR   fit one clip (pose, articulation, light, albedo) through the Mitsuba losses
     ponymitsuba train --config NAME --data DIR --out RUN   train a stage (resume, TensorBoard, torchrun)
     ponymitsuba bench render [--json]       renderer benchmark (ratios against a baseline in the same run)
+    ponymitsuba generate --run RUN --out DIR  new motions from a stage-2 run (--motions N --frames T)
+    ponymitsuba evaluate --run RUN --data DIR a stage-2 run: reconstruction, MCD, baselines, diversity, skating
     ponymitsuba bench train [--json]        stage-1 training step: seconds per step, peak RSS, Mitsuba's share
 """
 
@@ -131,6 +133,33 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     train.set_defaults(func=_run_train)
+
+    gen = sub.add_parser("generate", help="new motions from a stage-2 run: motions.json, posed meshes, an MP4 per motion")
+    gen.add_argument("--run", required=True, help="the stage-2 run folder")
+    gen.add_argument("--out", required=True, help="output folder")
+    source = gen.add_mutually_exclusive_group()
+    source.add_argument("--image", default=None, help="take shape, texture and viewpoint from this image (needs its animal mask)")
+    source.add_argument("--clip", default=None, help="... from one frame of this clip folder (SPEC or DAVIS layout)")
+    source.add_argument("--mesh", default=None, help="animate this mesh (rigged by the heuristic, written in its own vertex order)")
+    gen.add_argument("--mask", default=None, help="the animal mask of --image (default: IMG's _mask.png twin)")
+    gen.add_argument("--frame", type=int, default=None, help="the frame number of --clip (default: its first)")
+    gen.add_argument("--motions", type=int, default=4, help="how many motions (default 4)")
+    gen.add_argument("--frames", type=int, default=None, help="frames per motion (default K; longer ones are chained, supp 1.1)")
+    gen.add_argument("--scale", type=float, default=None, help="z ~ N(0, I) x scale (default: the run's model.sample_scale, 1.5)")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--resolution", type=int, default=256, help="MP4 size in pixels")
+    gen.add_argument("--spp", type=int, default=16, help="samples per pixel of the MP4 frames")
+    gen.add_argument("--quiet", action="store_true", help="no progress bar")
+    gen.set_defaults(func=_run_generate)
+
+    evaluate = sub.add_parser("evaluate", help="a stage-2 run on held-out clips: reconstruction, MCD, baselines, diversity, foot skating")
+    evaluate.add_argument("--run", required=True, help="the stage-2 run folder")
+    evaluate.add_argument("--data", required=True, help="the clips (the run's held-out split: the last data.heldout_clips folders)")
+    evaluate.add_argument("--samples", type=int, default=64, help="generated motions compared (default 64)")
+    evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.add_argument("--json", action="store_true", help="one JSON object on the last line of stdout")
+    evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
+    evaluate.set_defaults(func=_run_evaluate)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     from ponymitsuba.bench import render as bench_render
@@ -295,6 +324,28 @@ def _run_train(args) -> int:
     print(f"train: {summary['stage']} steps {summary['start_step']} -> {summary['final_step']}, final loss {loss}"
           f"{', eval ' + metrics if metrics else ''}, {summary['steps_per_second']:.1f} steps/s, "
           f"{summary['world_size']} process(es) -> {args.out}")
+    return 0
+
+
+def _run_generate(args) -> int:
+    from ponymitsuba.train.generate import generate
+
+    path = generate(args.run, args.out, image=args.image, mask=args.mask, clip=args.clip, frame=args.frame, mesh=args.mesh,
+                    motions=args.motions, frames=args.frames, scale=args.scale, seed=args.seed, resolution=args.resolution,
+                    spp=args.spp, show_progress=not args.quiet)
+    print(f"generate: wrote {path} (meshes/ and one MP4 per motion beside it)")
+    return 0
+
+
+def _run_evaluate(args) -> int:
+    import json
+
+    from ponymitsuba.train.evaluate import evaluate_run, format_report
+
+    report = evaluate_run(args.run, args.data, samples=args.samples, seed=args.seed, show_progress=not args.quiet)
+    print(format_report(report))
+    if args.json:
+        print(json.dumps(report))
     return 0
 
 

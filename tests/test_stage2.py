@@ -177,3 +177,100 @@ def test_fit_teacher_reads_poses_json(stage1_run, data_dir, tmp_path):
     train_set, _ = task.build_datasets(data_dir)
     truth = json.loads((folders[0] / "ground_truth.json").read_text())["bone_rotations_euler_xyz"]
     assert torch.allclose(train_set.records[0]["teacher"], torch.tensor(truth, dtype=torch.float32))
+
+
+# --------------------------------------------------------------------------- generation and evaluation
+
+
+@pytest.fixture(scope="module")
+def stage2_run(stage1_run, data_dir, tmp_path_factory):
+    run = tmp_path_factory.mktemp("stage2") / "run"
+    train(small_stage2(stage1_run, "teacher=network", "trainer.steps=3"), data_dir, run, show_progress=False)
+    return run
+
+
+def run_cli(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "ponymitsuba", *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+def test_generate_writes_chained_motions_meshes_and_videos(stage2_run, tmp_path):
+    out = tmp_path / "gen"
+    done = run_cli("generate", "--run", stage2_run, "--out", out, "--motions", "2", "--frames", "11", "--resolution", "48", "--spp", "1", "--quiet")
+    assert done.returncode == 0, done.stderr[-3000:]
+    doc = json.loads((out / "motions.json").read_text())
+    assert doc["schema"] == "ponymitsuba motions v1" and doc["frames_per_sequence"] == FRAMES and len(doc["motions"]) == 2
+    for motion in doc["motions"]:
+        frames = motion["frames"]
+        assert len(frames) == 11 and len(frames[0]["bone_rotations"]) == 20 and len(frames[0]["joints"]) == 21
+        # K=4: sample (4) + transition (2) + sample (4) + transition (2) ... cut to 11; seams where segments meet
+        assert motion["seams"] == [4, 6, 10]
+        assert len(list((out / "meshes" / motion["name"]).glob("*.ply"))) == 11 and (out / motion["video"]).stat().st_size > 0
+    from ponymitsuba.train.generate import read_motions
+
+    motions = read_motions(out / "motions.json")
+    assert motions[0]["angles"].shape == (11, 20, 3)
+
+
+def test_chained_seams_are_no_larger_than_the_steps_inside(stage2_run):
+    from ponymitsuba.train.generate import chain, load_motion_run, seam_report
+
+    model = load_motion_run(stage2_run).model
+    motion = chain(model, 50, torch.Generator().manual_seed(3))
+    assert motion["angles"].shape == (50, 20, 3)
+    # the first frame of each transition equals the sequence before it after the residual spreading, and so on
+    sequences = [s for s in motion["segments"] if s["kind"] == "sample"]
+    assert len(sequences) * FRAMES + (len(sequences) - 1) * (FRAMES - 2) >= 50
+    report = seam_report(motion["angles"], motion["seams"])
+    assert report["seams"] == len(motion["seams"]) > 0
+    assert report["max_seam_step_deg"] <= report["max_inside_step_deg"] * 1.5 + 1e-3
+
+
+def test_generate_bad_inputs_stop_and_leave_nothing_half_written(stage1_run, stage2_run, data_dir, tmp_path):
+    from PIL import Image
+
+    from ponymitsuba.train.generate import read_motions
+
+    done = run_cli("generate", "--run", stage1_run, "--out", tmp_path / "a", "--quiet")
+    assert done.returncode == 2 and "generation needs a stage-2" in done.stderr and not (tmp_path / "a").exists()
+    image = tmp_path / "cat.png"
+    Image.new("RGB", (32, 32), (120, 90, 60)).save(image)
+    done = run_cli("generate", "--run", stage2_run, "--out", tmp_path / "b", "--image", image, "--quiet")
+    assert done.returncode == 2 and "no animal mask for the image" in done.stderr and not (tmp_path / "b").exists()
+    Image.new("L", (32, 32), 0).save(tmp_path / "cat_mask.png")
+    done = run_cli("generate", "--run", stage2_run, "--out", tmp_path / "c", "--image", image, "--quiet")
+    assert done.returncode == 2 and "the mask is empty" in done.stderr and not (tmp_path / "c").exists()
+    bad = tmp_path / "motions.json"
+    bad.write_text(json.dumps({"motions": [{"frames": [{"bone_rotations": [[0.0, float("nan"), 0.0]] + [[0.0] * 3] * 19}]}]}))
+    with pytest.raises(InputError, match="motion 0 frame 0: bone_rotations holds NaN"):
+        read_motions(bad)
+    empty = tmp_path / "empty_run"
+    empty.mkdir()
+    (empty / "config.json").write_text((stage2_run / "config.json").read_text())
+    done = run_cli("generate", "--run", empty, "--out", tmp_path / "d", "--quiet")
+    assert done.returncode == 2 and "no checkpoint" in done.stderr
+
+
+def test_generate_from_a_clip_frame_takes_its_viewpoint(stage2_run, data_dir, tmp_path):
+    from ponymitsuba.data.clips import sequence_folders
+    from ponymitsuba.train.generate import generate
+
+    clip = sequence_folders(data_dir / "clips")[0]
+    path = generate(stage2_run, tmp_path / "gen", clip=clip, frame=1, motions=1, resolution=32, spp=1, show_progress=False)
+    doc = json.loads(path.read_text())
+    assert doc["subject"]["kind"] == "clip" and doc["subject"]["source"].endswith("#1")
+    assert len(doc["motions"][0]["frames"]) == FRAMES
+    translation = doc["motions"][0]["frames"][0]["root"]["translation"]
+    assert translation[2] > 1.0  # the reconstructed animal stands in front of the crop camera, not at the origin
+
+
+def test_evaluate_reports_reconstruction_generation_baselines_and_the_chain(stage2_run, data_dir):
+    done = run_cli("evaluate", "--run", stage2_run, "--data", data_dir, "--samples", "4", "--json", "--quiet")
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["reconstruction"]["clips"] == 1 and 0.0 <= report["reconstruction"]["pck"] <= 1.0
+    table = report["generation"]
+    assert {"generated", "rest", "random", "teacher_train", "heldout_truth", "train_truth"} <= set(table)
+    assert table["rest"]["diversity"] == 0.0 and table["rest"]["strength"] == 0.0 and table["rest"]["foot_skating"] == 0.0
+    assert table["random"]["strength"] > table["heldout_truth"]["strength"]  # independent random frames jump about
+    assert report["chain"]["frames"] == 50
+    assert json.loads((stage2_run / "evaluation.json").read_text())["generation"]["generated"]["mcd"] == table["generated"]["mcd"]
