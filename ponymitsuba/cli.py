@@ -12,6 +12,7 @@ Subcommands:
     ponymitsuba bench render [--json]       renderer benchmark (ratios against a baseline in the same run)
     ponymitsuba generate --run RUN --out DIR  new motions from a stage-2 run (--motions N --frames T)
     ponymitsuba evaluate --run RUN --data DIR a stage-2 run: reconstruction, MCD, baselines, diversity, skating
+    ponymitsuba ablate --init RUN --data DIR  the supp's Table 1-3 ablations (--preset quick)
     ponymitsuba bench train [--json]        stage-1 training step: seconds per step, peak RSS, Mitsuba's share
 """
 
@@ -160,6 +161,16 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", action="store_true", help="one JSON object on the last line of stdout")
     evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluate.set_defaults(func=_run_evaluate)
+
+    ablate = sub.add_parser("ablate", help="train and evaluate the supp's Table 1-3 variants from one stage-1 run; markdown + JSON tables")
+    ablate.add_argument("--preset", default="quick", help="quick (CPU, under an hour) or full")
+    ablate.add_argument("--init", required=True, metavar="STAGE1_RUN", help="the stage-1 run every variant starts from")
+    ablate.add_argument("--data", required=True, help="the clips (Tables 1 and 3; the run's held-out split)")
+    ablate.add_argument("--long-data", default=None, help="clips of >= 50 frames for Table 2 (default: rendered into OUT/long_data)")
+    ablate.add_argument("--out", default="out/ablation", help="output folder: one run per row, ablation.md, ablation.json")
+    ablate.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a stage-2 override for every row (repeatable)")
+    ablate.add_argument("--quiet", action="store_true", help="no progress bars")
+    ablate.set_defaults(func=_run_ablate)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     from ponymitsuba.bench import render as bench_render
@@ -346,6 +357,21 @@ def _run_evaluate(args) -> int:
     print(format_report(report))
     if args.json:
         print(json.dumps(report))
+    return 0
+
+
+def _run_ablate(args) -> int:
+    import dataclasses
+
+    from ponymitsuba.errors import InputError
+    from ponymitsuba.train.ablate import ABLATION_PRESETS, format_tables, run_ablation
+
+    if args.preset not in ABLATION_PRESETS:
+        raise InputError(f"unknown ablation preset {args.preset!r}; presets: {', '.join(ABLATION_PRESETS)}")
+    preset = dataclasses.replace(ABLATION_PRESETS[args.preset], overrides=tuple(args.set))
+    report = run_ablation(args.init, args.data, args.out, preset, long_data=args.long_data, show_progress=not args.quiet)
+    print(format_tables(report["tables"]), end="")
+    print(f"ablate: {report['seconds']:.0f} s -> {args.out}/ablation.md, ablation.json")
     return 0
 
 

@@ -274,3 +274,23 @@ def test_evaluate_reports_reconstruction_generation_baselines_and_the_chain(stag
     assert table["random"]["strength"] > table["heldout_truth"]["strength"]  # independent random frames jump about
     assert report["chain"]["frames"] == 50
     assert json.loads((stage2_run / "evaluation.json").read_text())["generation"]["generated"]["mcd"] == table["generated"]["mcd"]
+
+
+@pytest.mark.slow  # about 3 minutes: 9 small runs and a rendered set of 50-frame clips
+def test_ablate_trains_every_row_writes_the_tables_and_resumes_without_training(stage1_run, data_dir, tmp_path, monkeypatch):
+    from ponymitsuba.train import ablate, trainer
+
+    preset = ablate.AblationPreset(steps=2, render_steps=1, samples=2, long_clips=2, long_frames=50, long_heldout=1, long_resolution=48,
+                                   overrides=(f"model.frames={FRAMES}", "data.heldout_clips=1", "model.width=16", "model.layers=1",
+                                              "model.feedforward=32", "trainer.batch_clips=2", "teacher=network", "trainer.eval_every=0"))
+    report = ablate.run_ablation(stage1_run, data_dir, tmp_path / "abl", preset, show_progress=False)
+    tables = report["tables"]
+    assert set(tables["table1"]) == {"final", "no_spatial", "no_teacher", "no_vae"}
+    assert all(0.0 <= r["mask_iou"] <= 1.0 for r in tables["table1"].values())
+    assert all(tables["table2"][k]["mcd"] is not None for k in ("10", "20", "50"))
+    assert tables["table3"]["0.001"]["mask_iou"] == tables["table1"]["final"]["mask_iou"]
+    text = (tmp_path / "abl" / "ablation.md").read_text()
+    assert "Table 1" in text and "| no_vae |" in text and "| 50 |" in text and "44.3%" in text
+    monkeypatch.setattr(trainer, "train", lambda *a, **k: pytest.fail("a finished row was trained again"))
+    again = ablate.run_ablation(stage1_run, data_dir, tmp_path / "abl", preset, show_progress=False)
+    assert again["tables"] == tables

@@ -16,7 +16,8 @@ folders of DIR). What is measured (docs/motion.md gives the definitions):
   instance's rest skeleton posed by the motion's bone rotations, root held
   (the motion alone, not the animal's shape or path), projected
   orthographically from a fixed three-quarter view (yaw 45, pitch 20
-  degrees). MCD (`metrics.motion_chamfer_distance`) against the held-out
+  degrees). MCD (`metrics.motion_chamfer_distance`, motions cut into 10-frame
+  pieces as supp 2.3 does for K = 20 and 50) against the held-out
   clips' true motions, for the generated set and the baselines: the rest
   pose held still, random rotations uniform within the joint limits drawn
   per frame, the teacher's motions of the training clips, and the training
@@ -203,7 +204,7 @@ def evaluate_run(run: str | os.PathLike, data: str | os.PathLike, samples: int =
                    "foot_skating": float(np.mean([M.foot_skating(f, contact_height=CONTACT_HEIGHT) for f in feet])),
                    "diversity": float(M.motion_diversity(keypoints)) if angles.shape[0] >= 2 else 0.0}
             if name != "heldout_truth":
-                row["mcd"] = float(M.motion_chamfer_distance(list(keypoints), list(reference), piece=None))
+                row["mcd"] = float(M.motion_chamfer_distance(list(keypoints), list(reference), piece=10))
             table[name] = row
         report["generation"] = table
         floor = table.get("train_truth", {}).get("mcd")
