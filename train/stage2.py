@@ -274,8 +274,10 @@ def teacher_record(frozen: FrozenStage1, item: dict, teacher: str, fit_dir: Path
     return {k: (v.detach().contiguous() if isinstance(v, torch.Tensor) else v) for k, v in record.items()}
 
 
-def _cache_folder(run_dir: Path, frozen: FrozenStage1, teacher: str, clip_cfg) -> Path:
-    key = json.dumps([frozen.checksum, teacher, clip_cfg.resolution, clip_cfg.margin, clip_cfg.clip_length, clip_cfg.clip_step])
+def _cache_folder(run_dir: Path, frozen: FrozenStage1, teacher: str, clip_cfg, data_dir: Path) -> Path:
+    """RUN/cache/<teacher>-<key>: the key hashes what the records depend on (stage-1 weights, teacher, crops, data folder)."""
+    key = json.dumps([frozen.checksum, teacher, clip_cfg.resolution, clip_cfg.margin, clip_cfg.clip_length, clip_cfg.clip_step,
+                      str(Path(data_dir).resolve())])
     return run_dir / CACHE_DIR / f"{teacher}-{hashlib.sha256(key.encode()).hexdigest()[:12]}"
 
 
@@ -394,7 +396,7 @@ class Stage2Task(TrainTask):
             raise InputError(f"no training clips: {len(folders)} clip folders, {cfg.heldout_clips} held out", data_dir)
         clip_cfg = self.clip_config()
         # outside a training run (the library called directly) the cache goes beside the data
-        folder = _cache_folder(self.run_dir or Path(data_dir), self.frozen, self.config.teacher, clip_cfg)
+        folder = _cache_folder(self.run_dir or Path(data_dir), self.frozen, self.config.teacher, clip_cfg, Path(data_dir))
         train_clips = ClipDataset(train, clip_cfg)
         self._clip_sets["train"] = train_clips
         self._train_records = teacher_cache(self.frozen, train_clips, self.config.teacher, folder / "train", cfg.fit_dir, desc="stage-2 cache (train)")
