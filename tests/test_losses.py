@@ -150,3 +150,32 @@ def test_silhouette_chamfer_hand_case():
     assert scores.shape == (1, 2)
     assert scores[0, 0].item() == pytest.approx(1 / 16 + 1 / 8)  # outside: (0 + 1/8) / 2; uncovered: 1 px / 8
     assert scores[0, 1].item() == pytest.approx(2 / 8)
+
+
+def test_silhouette_chamfer_matches_min_over_a_differentiable_cdist_and_is_finite_at_zero_distance():
+    """The fast path (nearest point found without autograd) against the obvious one: same values and gradients."""
+    import torch.nn.functional as F
+
+    def reference(points_uv, target_uv, exterior_dt, image_size):
+        frames, hypotheses, count = points_uv.shape[:3]
+        grid = (points_uv / image_size * 2.0 - 1.0).reshape(frames, hypotheses * count, 1, 2)
+        outside = F.grid_sample(exterior_dt[:, None], grid, mode="bilinear", padding_mode="border", align_corners=False)
+        targets = target_uv[:, None].expand(-1, hypotheses, -1, -1).reshape(frames * hypotheses, -1, 1, 2)
+        distances = (targets - points_uv.reshape(frames * hypotheses, 1, count, 2)).norm(dim=-1)  # [F H, M, P]
+        return outside.view(frames, hypotheses, count).mean(-1) + distances.min(-1).values.mean(-1).view(frames, hypotheses) / image_size
+
+    generator = torch.Generator().manual_seed(0)
+    points = (torch.rand(3, 4, 50, 2, generator=generator, dtype=torch.float64) * 32).requires_grad_(True)
+    targets = torch.rand(3, 70, 2, generator=generator, dtype=torch.float64) * 32
+    dt = torch.rand(3, 32, 32, generator=generator, dtype=torch.float64)
+    weights = torch.arange(12.0, dtype=torch.float64).view(3, 4)
+    fast = L.silhouette_chamfer(points, targets, dt, 32)
+    slow = reference(points, targets, dt, 32)
+    assert torch.allclose(fast, slow, atol=1e-10)
+    g_fast, = torch.autograd.grad((fast * weights).sum(), points)
+    g_slow, = torch.autograd.grad((slow * weights).sum(), points)
+    assert torch.allclose(g_fast, g_slow, atol=1e-10)
+    on_point = targets.clone()
+    on_point[:, 0] = points.detach()[:, 0, 0]  # a target exactly on a projected vertex
+    g, = torch.autograd.grad(L.silhouette_chamfer(points, on_point, dt, 32).sum(), points)
+    assert torch.isfinite(g).all()
