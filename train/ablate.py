@@ -142,7 +142,9 @@ def run_ablation(init: str | os.PathLike, data: str | os.PathLike, out: str | os
         name = f"{table}/{row}"
         if show_progress:
             print(f"ablate: {name}", flush=True)
-        config = apply_overrides(stage_preset(preset.base), [f"init={Path(init).resolve()}", *preset.overrides, *overrides])
+        # one teacher cache for every row (records are whole sequences: every K cuts its windows from them)
+        shared = [f"init={Path(init).resolve()}", f"data.cache_dir={(out / 'cache').resolve()}"]
+        config = apply_overrides(stage_preset(preset.base), [*shared, *preset.overrides, *overrides])
         source = long_folder if kind == "long" else Path(data)
         results[name] = _train_and_evaluate(config, source, out / table / row.replace("=", "_"), preset.samples, show_progress)
     results["table3/kl=0.001"] = results["table1/final"]

@@ -102,7 +102,7 @@ def _truth(folder: Path) -> dict | None:
     return truth if truth.get("bone_rotations_euler_xyz") is not None else None
 
 
-def _pck_of_pose(frozen, record: dict, angles: torch.Tensor, item: dict, truth: dict) -> tuple[int, int]:
+def _pck_of_pose(frozen, record: dict, angles: torch.Tensor, truth: dict) -> tuple[int, int]:
     """(correct, visible) PCK@0.1 counts of the 21 joints posed by `angles` under the record's root pose, in the full frame."""
     from ponymitsuba.model.articulation import project_to_pixels
     from ponymitsuba.rig.skinning import posed_joints
@@ -112,7 +112,7 @@ def _pck_of_pose(frozen, record: dict, angles: torch.Tensor, item: dict, truth: 
         joints = posed_joints(record["rest_joints"], model.skeleton, angles, record["rotation"], record["translation"])  # [K, J, 3] world
         cam = joints @ model.world_to_camera[:3, :3].T + model.world_to_camera[:3, 3]
         uv = project_to_pixels(cam, model.focal_px, model.image_size, model.image_size)  # crop pixels
-    boxes = item["crop_boxes"]  # [K, 3] x0, y0, side of the crop in the full frame
+    boxes = record["crop_boxes"]  # [K, 3] x0, y0, side of the crop in the full frame
     full = boxes[:, None, :2] + uv * (boxes[:, None, 2:3] / model.image_size)
     correct = visible = 0
     for k, t in enumerate(record["frame_indices"].tolist()):
@@ -142,30 +142,27 @@ def evaluate_run(run: str | os.PathLike, data: str | os.PathLike, samples: int =
     train_set, heldout_set = task.build_datasets(Path(data))
     if heldout_set is None:
         raise InputError("the run holds out no clips (data.heldout_clips = 0): nothing to evaluate on", data)
-    heldout_clips, train_clips = task._clip_sets["heldout"], task._clip_sets["train"]
     skeleton, rest_joints = frozen.model.skeleton, frozen.model.rest_joints
 
     # ---------------------------------------------------------------- reconstruction
     errors, ious, ious_teacher = [], [], []
     pck = {"vae": [0, 0], "teacher": [0, 0]}
     heldout_truth: list[torch.Tensor] = []
-    for index, record in enumerate(tqdm(heldout_set.records, desc="evaluate: reconstruction", unit="clip", disable=not show_progress)):
+    for record in (tqdm(heldout_set.records, desc="evaluate: reconstruction", unit="clip", disable=not show_progress)):
         angles = task.reconstruct(model, record)
         errors.append(float(torch.rad2deg((angles - record["teacher"]).abs()).mean()))
         target = record["masks"].float() / 255.0
         for pose, into in ((angles, ious), (record["teacher"], ious_teacher)):
             masks = task.render_masks(record, pose)
             into += [M.mask_iou(masks[t], target[t]) for t in range(masks.shape[0])]
-        folder = next(s.folder for s in heldout_clips.sequences if s.name == record["sequence"])
-        truth = _truth(folder)
+        truth = _truth(record["folder"])
         if truth is not None and truth.get("keypoints_2d") is not None:
-            item = heldout_clips[index]
             for name, pose in (("vae", angles), ("teacher", record["teacher"])):
-                c, v = _pck_of_pose(frozen, record, pose, item, truth)
+                c, v = _pck_of_pose(frozen, record, pose, truth)
                 pck[name][0] += c
                 pck[name][1] += v
-    for sequence in heldout_clips.sequences:
-        truth = _truth(sequence.folder)
+    for sequence in heldout_set.sequences:
+        truth = _truth(sequence["folder"])
         if truth is not None:
             heldout_truth += _windows(torch.tensor(truth["bone_rotations_euler_xyz"], dtype=torch.float32), k)
     reconstruction = {"clips": len(errors), "angle_error_deg": float(np.mean(errors)), "mask_iou": float(np.mean(ious)),
@@ -181,8 +178,8 @@ def evaluate_run(run: str | os.PathLike, data: str | os.PathLike, samples: int =
         _, generated = sample_motions(model, samples, generator)
         limits = _angle_limits(model)
         train_truth = []
-        for sequence in train_clips.sequences:
-            truth = _truth(sequence.folder)
+        for sequence in train_set.sequences:
+            truth = _truth(sequence["folder"])
             if truth is not None:
                 train_truth += _windows(torch.tensor(truth["bone_rotations_euler_xyz"], dtype=torch.float32), k)
         sets = {

@@ -89,6 +89,9 @@ class Stage2DataConfig:
     fit_dir: Path | None = None
     """teacher "fit": the folder holding one `ponymitsuba fit` output folder per clip, named as the clip's folder."""
 
+    cache_dir: Path | None = None
+    """Where the teacher cache lives (None: RUN/cache); runs from one stage-1 run on one data folder can share it."""
+
 
 @dataclass
 class Stage2LossConfig:
@@ -274,27 +277,43 @@ def teacher_record(frozen: FrozenStage1, item: dict, teacher: str, fit_dir: Path
     return {k: (v.detach().contiguous() if isinstance(v, torch.Tensor) else v) for k, v in record.items()}
 
 
-def _cache_folder(run_dir: Path, frozen: FrozenStage1, teacher: str, clip_cfg, data_dir: Path) -> Path:
-    """RUN/cache/<teacher>-<key>: the key hashes what the records depend on (stage-1 weights, teacher, crops, data folder)."""
-    key = json.dumps([frozen.checksum, teacher, clip_cfg.resolution, clip_cfg.margin, clip_cfg.clip_length, clip_cfg.clip_step,
-                      str(Path(data_dir).resolve())])
-    return run_dir / CACHE_DIR / f"{teacher}-{hashlib.sha256(key.encode()).hexdigest()[:12]}"
+def _cache_folder(root: Path, frozen: FrozenStage1, teacher: str, clip_cfg, data_dir: Path) -> Path:
+    """ROOT/cache/<teacher>-<key>: the key hashes what the records depend on (stage-1 weights, teacher, crops, data folder).
+
+    Records are whole sequences (windows are cut from them), so runs of any K share one cache."""
+    key = json.dumps([frozen.checksum, teacher, clip_cfg.resolution, clip_cfg.margin, str(Path(data_dir).resolve())])
+    return root / CACHE_DIR / f"{teacher}-{hashlib.sha256(key.encode()).hexdigest()[:12]}"
 
 
-def teacher_cache(frozen: FrozenStage1, clips, teacher: str, folder: Path, fit_dir: Path | None = None,
+PER_FRAME_KEYS = ("features", "global", "teacher", "network_angles", "rotation", "translation", "light_direction", "ambient", "diffuse",
+                  "albedo", "masks", "frame_indices", "crop_boxes")
+"""Keys of a cached record with one entry per frame (the others are per sequence)."""
+
+
+def _whole_sequence(folder: Path, resolution: int, margin: float):
+    """A `ClipDataset` whose one item is every frame of the sequence in `folder` (crops as stage 1 cut them)."""
+    from ponymitsuba.data.clips import ClipDataConfig, ClipDataset
+
+    frames = len(ClipDataset([folder], ClipDataConfig(resolution=resolution, margin=margin, clip_length=1)))
+    try:
+        return ClipDataset([folder], ClipDataConfig(resolution=resolution, margin=margin, clip_length=frames, clip_step=frames))
+    except InputError as err:
+        raise InputError(f"stage 2 reads every sequence whole, and this one has gaps ({err.problem})", folder) from None
+
+
+def teacher_cache(frozen: FrozenStage1, folders: list[Path], teacher: str, folder: Path, clip_cfg, fit_dir: Path | None = None,
                   show_progress: bool = True, desc: str = "stage-2 cache") -> list[dict]:
-    """`teacher_record` of every item of the `ClipDataset` `clips`, one file per clip in `folder` (written atomically;
-    a killed run keeps the clips it finished and computes only the rest)."""
+    """`teacher_record` of every sequence folder (all its frames at once), one file per sequence in `folder`, written
+    atomically: a killed run keeps the sequences it finished and computes only the rest. Each record also holds
+    "folder" (the sequence folder) and "crop_boxes" [T, 3]."""
     from tqdm import tqdm
 
     from ponymitsuba.io.atomic import atomic_path
 
     folder.mkdir(parents=True, exist_ok=True)
     records = []
-    for index in tqdm(range(len(clips)), desc=desc, unit="clip", disable=not show_progress, dynamic_ncols=True):
-        sequence, frames = clips.items[index][0], clips.items[index][1]
-        name = f"{clips.sequences[sequence].name}_{frames[0]:07d}.pt"
-        path = folder / name
+    for sequence_folder in tqdm(folders, desc=desc, unit="clip", disable=not show_progress, dynamic_ncols=True):
+        path = folder / f"{Path(sequence_folder).name}.pt"
         record = None
         if path.is_file():
             try:
@@ -302,18 +321,34 @@ def teacher_cache(frozen: FrozenStage1, clips, teacher: str, folder: Path, fit_d
             except Exception:  # a file from another version: computed again
                 record = None
         if record is None:
-            record = teacher_record(frozen, clips[index], teacher, fit_dir)
+            item = _whole_sequence(Path(sequence_folder), clip_cfg.resolution, clip_cfg.margin)[0]
+            record = teacher_record(frozen, item, teacher, fit_dir)
+            record["crop_boxes"] = item["crop_boxes"].clone()
+            record["folder"] = str(sequence_folder)
             with atomic_path(path) as tmp:
                 torch.save(record, tmp)
         records.append(record)
     return records
 
 
-class _RecordSet(torch.utils.data.Dataset):
-    """Training items of cached records: {"features", "global", "teacher", "index"}."""
+def window(record: dict, start: int, frames: int) -> dict:
+    """Frames start .. start + frames - 1 of a cached sequence record (per-frame tensors sliced, the rest shared)."""
+    out = {k: (v[start:start + frames] if k in PER_FRAME_KEYS else v) for k, v in record.items()}
+    out["window_start"] = start
+    return out
 
-    def __init__(self, records: list[dict]):
-        self.records = records
+
+class _RecordSet(torch.utils.data.Dataset):
+    """K-frame windows of cached sequence records; items {"features", "global", "teacher", "index"}.
+
+    sequences: the cached records (whole sequences); records: the windows (`window`), `step` frames apart
+    (a sequence shorter than K gives none)."""
+
+    def __init__(self, sequences: list[dict], frames: int, step: int | None = None):
+        step = int(step or frames)
+        self.sequences = sequences
+        self.records = [window(r, start, frames) for r in sequences for start in range(0, r["teacher"].shape[0] - frames + 1, step)]
+        self.sequence_of = [s for s, r in enumerate(sequences) for _ in range(0, r["teacher"].shape[0] - frames + 1, step)]
 
     def __len__(self) -> int:
         return len(self.records)
@@ -381,12 +416,11 @@ class Stage2Task(TrainTask):
                               clip_step=self.config.data.clip_step)
 
     def build_datasets(self, data_dir: Path):
-        from ponymitsuba.data.clips import ClipDataset
         from ponymitsuba.train.stage1 import _clip_folders
 
         if data_dir is None:
             raise InputError("stage 2 needs --data (the clips stage 1 was trained on, or others of the same animal)")
-        cfg = self.config.data
+        cfg, frames = self.config.data, self.config.model.frames
         folders = _clip_folders(Path(data_dir), cfg)
         heldout = folders[len(folders) - cfg.heldout_clips:] if cfg.heldout_clips > 0 else []
         train = folders[: len(folders) - len(heldout)]
@@ -395,20 +429,30 @@ class Stage2Task(TrainTask):
         if not train:
             raise InputError(f"no training clips: {len(folders)} clip folders, {cfg.heldout_clips} held out", data_dir)
         clip_cfg = self.clip_config()
-        # outside a training run (the library called directly) the cache goes beside the data
-        folder = _cache_folder(self.run_dir or Path(data_dir), self.frozen, self.config.teacher, clip_cfg, Path(data_dir))
-        train_clips = ClipDataset(train, clip_cfg)
-        self._clip_sets["train"] = train_clips
-        self._train_records = teacher_cache(self.frozen, train_clips, self.config.teacher, folder / "train", cfg.fit_dir, desc="stage-2 cache (train)")
+        root = Path(cfg.cache_dir) if cfg.cache_dir is not None else (self.run_dir or Path(data_dir))
+        folder = _cache_folder(root, self.frozen, self.config.teacher, clip_cfg, Path(data_dir))
+        train_sequences = teacher_cache(self.frozen, train, self.config.teacher, folder / "train", clip_cfg, cfg.fit_dir,
+                                        desc="stage-2 cache (train)")
+        train_set = _RecordSet(train_sequences, frames, cfg.clip_step)
+        if len(train_set) == 0:
+            raise InputError(f"no training clip has {frames} frames (model.frames)", data_dir)
+        self._train_records = train_set.records
         heldout_set = None
         if heldout:
-            heldout_clips = ClipDataset(heldout, clip_cfg)
-            self._clip_sets["heldout"] = heldout_clips
             # held-out clips are never trained on; their teacher is the measure of reconstruction
             teacher = "refined" if self.config.teacher == "fit" and cfg.fit_dir is None else self.config.teacher
-            heldout_set = _RecordSet(teacher_cache(self.frozen, heldout_clips, teacher, folder / "heldout", cfg.fit_dir,
-                                                   desc="stage-2 cache (held out)"))
-        return _RecordSet(self._train_records), heldout_set
+            heldout_set = _RecordSet(teacher_cache(self.frozen, heldout, teacher, folder / "heldout", clip_cfg, cfg.fit_dir,
+                                                   desc="stage-2 cache (held out)"), frames, cfg.clip_step)
+        return train_set, heldout_set
+
+    def _window_item(self, record: dict) -> dict:
+        """Images and distance transforms of a training window (rendering losses), its sequence decoded once."""
+        key = record["folder"]
+        if key not in self._clip_sets:
+            clip_cfg = self.clip_config()
+            self._clip_sets[key] = _whole_sequence(Path(key), clip_cfg.resolution, clip_cfg.margin)[0]
+        item, start, frames = self._clip_sets[key], record["window_start"], record["teacher"].shape[0]
+        return {k: item[k][start:start + frames] for k in ("images", "masks", "dts", "dts_inside")}
 
     # ----------------------------------------------------------------- one step
 
@@ -424,7 +468,8 @@ class Stage2Task(TrainTask):
         total, terms_sum = angles.new_zeros(()), {}
         for c in range(clips):
             index = int(batch["index"][c])
-            record, item = self._train_records[index], self._clip_sets["train"][index]
+            record = self._train_records[index]
+            item = self._window_item(record)
             vertices = posed_vertices(self.frozen, record, angles[c])
             cameras = self.frozen.model.world_to_camera.expand(vertices.shape[0], 4, 4)
             lights = Lights(record["light_direction"], record["ambient"], record["diffuse"])
@@ -489,7 +534,7 @@ class Stage2Task(TrainTask):
                 for name, pose, into in (("vae", angles, ious), ("teacher", record["teacher"], ious_teacher)):
                     masks = self.render_masks(record, pose)
                     into += [mask_iou(masks[t], target[t]) for t in range(masks.shape[0])]
-                truth = _ground_truth_angles(record, self._clip_sets.get("heldout"))
+                truth = _ground_truth_angles(record)
                 if truth is not None:
                     errors_gt.append(float(torch.rad2deg((angles - truth).abs()).mean()))
                     errors_gt_teacher.append(float(torch.rad2deg((record["teacher"] - truth).abs()).mean()))
@@ -505,13 +550,10 @@ class Stage2Task(TrainTask):
         return result
 
 
-def _ground_truth_angles(record: dict, clips) -> torch.Tensor | None:
-    """[K, B, 3] true bone rotations of a cached clip's frames from its folder's ground_truth.json (None: none)."""
-    if clips is None:
-        return None
-    folder = next((s.folder for s in clips.sequences if s.name == record["sequence"]), None)
-    path = None if folder is None else Path(folder) / "ground_truth.json"
-    if path is None or not path.is_file():
+def _ground_truth_angles(record: dict) -> torch.Tensor | None:
+    """[K, B, 3] true bone rotations of a cached window's frames from its folder's ground_truth.json (None: none)."""
+    path = Path(record["folder"]) / "ground_truth.json"
+    if not path.is_file():
         return None
     rotations = json.loads(path.read_text()).get("bone_rotations_euler_xyz")
     if rotations is None:
