@@ -38,7 +38,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -454,10 +453,3 @@ def generate(run: str | os.PathLike, out_dir: str | os.PathLike, *, image=None, 
             m["faces"] = faces
     return write_motions(out_dir, subject, made, header, pose_input=pose_input, resolution=resolution, spp=spp, show_progress=show_progress)
 
-
-def remove_outputs(out_dir: str | os.PathLike) -> None:
-    """Delete what `generate` writes in `out_dir` (for --overwrite)."""
-    out = Path(out_dir)
-    shutil.rmtree(out / "meshes", ignore_errors=True)
-    for path in list(out.glob("motion_*.mp4")) + [out / "motions.json"]:
-        path.unlink(missing_ok=True)

@@ -42,7 +42,6 @@ and ``angle_error_gt_teacher_deg`` against the true bone rotations.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
