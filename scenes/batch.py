@@ -16,7 +16,8 @@ import math
 import numpy as np
 
 from ponymitsuba.backend import mitsuba
-from ponymitsuba.scenes.training import empty_mesh
+from ponymitsuba.scenes.normals import smooth_vertex_normals
+from ponymitsuba.scenes.training import empty_mesh, faces_jit
 
 
 def object_key(frame: int) -> str:
@@ -56,6 +57,7 @@ class BatchScene:
             keys += [f"{object_key(b)}.vertex_normals" for b in range(frames)]
         self.params.keep(keys)
         self.offsets = np.zeros((frames, 3))
+        self.faces = faces_jit(faces) if with_albedo else None
 
     @staticmethod
     def spacing(vertices_cam: np.ndarray, half_diagonal_fov: float) -> float:
@@ -97,6 +99,10 @@ class BatchScene:
                 self.params[f"{object_key(b)}.vertex_albedo"] = values
             if self.with_albedo and normals is not None:  # kept by Mitsuba instead of recomputed
                 self.params[f"{object_key(b)}.vertex_normals"] = mi.Float(np.ascontiguousarray(normals[b], dtype=np.float32).ravel())
+            elif self.with_albedo:
+                # Ours rather than Mitsuba's recomputation: the same normals, with a derivative that stays
+                # finite on collapsed faces (`scenes.normals`); Mitsuba keeps normals written with the positions.
+                self.params[f"{object_key(b)}.vertex_normals"] = smooth_vertex_normals(positions, self.faces, self.num_vertices)
         self.params.update()
         for b in range(self.frames):
             written["vertices"].append(self.params[f"{object_key(b)}.vertex_positions"])

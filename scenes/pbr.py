@@ -20,7 +20,7 @@ import numpy as np
 
 from ponymitsuba.backend import mitsuba
 from ponymitsuba.errors import InputError
-from ponymitsuba.scenes.training import camera_space_sensor, empty_mesh, write_frame_params
+from ponymitsuba.scenes.training import camera_space_sensor, empty_mesh, faces_jit, write_frame_params
 
 KEY_VERTICES = "object.vertex_positions"
 KEY_ALBEDO = "object.vertex_albedo"
@@ -96,6 +96,7 @@ class PbrScene:
         options.validate()
         self.options = options
         mesh = empty_mesh("object", faces, key.num_vertices, normals=True, albedo=True)
+        self.faces = faces_jit(faces)  # the smooth normals are written with each frame (`write_frame_params`)
         colour = {"type": "mesh_attribute", "name": "vertex_albedo"}
         if options.bsdf == "diffuse":
             bsdf = {"type": "twosided", "material": {"type": "diffuse", "reflectance": colour}}
@@ -131,7 +132,7 @@ class PbrScene:
         written = {KEY_VERTICES: mi.Float(np.ascontiguousarray(vertices, dtype=np.float32).ravel())}
         if albedo is not None:
             written[KEY_ALBEDO] = mi.Float(np.ascontiguousarray(albedo, dtype=np.float32).ravel())
-        write_frame_params(self.params, written, grad, normals)
+        write_frame_params(self.params, written, grad, normals, self.faces)
         if light is not None:
             direction, ambient, diffuse = light
             if self.options.sun:

@@ -72,11 +72,14 @@ def empty_mesh(name: str, faces: np.ndarray, num_vertices: int, normals: bool, a
     return mesh
 
 
-def write_frame_params(params, written: dict, grad: bool, normals: np.ndarray | None) -> None:
+def write_frame_params(params, written: dict, grad: bool, normals: np.ndarray | None, faces=None) -> None:
     """Write `written` (key -> drjit value) into `params`, tracking gradients if `grad`.
 
     Host-computed `normals` are written with the positions: Mitsuba then keeps
-    them instead of recomputing its own (deterministic renders).
+    them instead of recomputing its own (deterministic renders). Without them,
+    a `grad` write with `faces` (the mesh's `mi.Vector3u`) writes the smooth
+    normals of `scenes.normals` computed from the positions, so that their
+    derivative stays finite on collapsed faces (Mitsuba's own gives NaN there).
     """
     mi = mitsuba()
     import drjit as dr
@@ -87,6 +90,17 @@ def write_frame_params(params, written: dict, grad: bool, normals: np.ndarray | 
         params[key] = value
     if normals is not None:
         params["object.vertex_normals"] = mi.Float(np.ascontiguousarray(normals, dtype=np.float32).ravel())
+    elif grad and faces is not None:
+        from ponymitsuba.scenes.normals import smooth_vertex_normals
+
+        positions = written[KEY_VERTICES]
+        params["object.vertex_normals"] = smooth_vertex_normals(positions, faces, dr.width(positions) // 3)
+
+
+def faces_jit(faces: np.ndarray):
+    """(F, 3) vertex indices as the `mi.Vector3u` that `scenes.normals.smooth_vertex_normals` takes."""
+    mi = mitsuba()
+    return mi.Vector3u(np.ascontiguousarray(faces, dtype=np.uint32).T)
 
 
 class TrainingScene:
@@ -120,6 +134,8 @@ class TrainingScene:
             }
         )
         self.integrator = self.scene.integrator()
+        # Shading differentiates the smooth normals: written with each frame (`write_frame_params`).
+        self.faces = faces_jit(faces) if self.mode == "shading" else None
         self.params = mi.traverse(self.scene)
         keep = [KEY_VERTICES, "object.vertex_normals"] + ([KEY_ALBEDO, KEY_LIGHT_DIRECTION, KEY_AMBIENT, KEY_DIFFUSE] if self.mode == "shading" else [])
         self.params.keep(keep)
@@ -145,7 +161,7 @@ class TrainingScene:
                 written[KEY_DIFFUSE] = mi.Float(float(diffuse))
             if albedo is not None:
                 written[KEY_ALBEDO] = mi.Float(np.ascontiguousarray(albedo, dtype=np.float32).ravel())
-        write_frame_params(self.params, written, grad, normals)
+        write_frame_params(self.params, written, grad, normals, self.faces)
         self.params.update()
         self.generation += 1
         return {key: self.params[key] for key in written}

@@ -15,6 +15,7 @@ scene in between, the frame is written back first.
 from __future__ import annotations
 
 import itertools
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -199,6 +200,30 @@ def release_scenes(keep_frames: int | None = None) -> int:
     return freed
 
 
+def _warn_if_nonfinite(grads) -> None:
+    """Warn, naming the frames, when Mitsuba hands back NaN or Inf gradients.
+
+    The loss gradient reaching the renderer is checked (`backward` raises on
+    it), so a non-finite value here was born inside the renderer's backward
+    pass. The values go on to torch unchanged; the warning says where to look
+    when a training step then reports a NaN gradient norm with a finite loss.
+    """
+    named = {"vertices": grads.vertices, "light direction": grads.light_direction, "ambient": grads.ambient,
+             "diffuse": grads.diffuse, "albedo": grads.albedo}
+    parts = []
+    for name, array in named.items():
+        if array is None or np.isfinite(array).all():
+            continue
+        frames = np.nonzero(~np.isfinite(array).reshape(array.shape[0], -1).all(1))[0].tolist()
+        if name == "vertices":
+            counts = (~np.isfinite(array)).any(-1).sum(-1)
+            parts.append("vertices (" + ", ".join(f"frame {b}: {int(counts[b])} of {array.shape[1]}" for b in frames) + ")")
+        else:
+            parts.append(f"{name} (frames {frames})")
+    if parts:
+        warnings.warn(f"render: Mitsuba's backward pass returned non-finite gradients of {'; '.join(parts)}", RuntimeWarning)
+
+
 class _MitsubaRender(torch.autograd.Function):
     """Camera-space vertices, light and albedo -> RGBA images."""
 
@@ -228,6 +253,7 @@ class _MitsubaRender(torch.autograd.Function):
         if not np.isfinite(grad_np).all():
             raise FloatingPointError("the loss gradient reaching the renderer holds NaN or Inf; check the loss")
         grads = ctx.backend.backward(ctx.arrays, ctx.state, grad_np, ctx.seed, ctx.settings.spp_grad)
+        _warn_if_nonfinite(grads)
 
         def back(array):
             return None if array is None else torch.from_numpy(array).to(device=ctx.device, dtype=ctx.dtype)
