@@ -74,8 +74,8 @@ def test_stage2_quick_trains_three_steps_through_the_cli(stage1_run, data_dir, t
     cached = list((run / "cache").glob("network-*/train/*.pt"))
     assert len(cached) == 2  # one record per training clip
     # a stage-2 run is no stage-1 run
-    again = subprocess.run([sys.executable, "-m", "ponymitsuba", "train", "--config", "stage2-quick", "--init", str(run), "--data",
-                            str(data_dir), "--out", str(tmp_path / "run2"), "--quiet"], capture_output=True, text=True, timeout=300)
+    again = run_cli("train", "--config", "stage2-quick", "--init", run, "--data", data_dir, "--out", tmp_path / "run2", "--quiet",
+                    "--set", "torch_threads=null")
     assert again.returncode == 2 and "is a checkpoint of stage 'stage2', not of stage 1" in again.stderr
     assert not (tmp_path / "run2").exists()
 
@@ -189,8 +189,22 @@ def stage2_run(stage1_run, data_dir, tmp_path_factory):
     return run
 
 
-def run_cli(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "ponymitsuba", *map(str, args)], capture_output=True, text=True, timeout=timeout)
+class _Done:
+    def __init__(self, returncode, stdout, stderr):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+def run_cli(*args):
+    """`ponymitsuba ARGS` in this process (the train test above runs the real command line once)."""
+    import contextlib
+    import io
+
+    from ponymitsuba.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in args])
+    return _Done(code, out.getvalue(), err.getvalue())
 
 
 def test_generate_writes_chained_motions_meshes_and_videos(stage2_run, tmp_path):

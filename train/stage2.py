@@ -564,9 +564,11 @@ def _ground_truth_angles(record: dict) -> torch.Tensor | None:
 
 
 def quick_preset() -> Stage2Config:
-    """CPU minutes: a VAE of width 128 (2 layers per transformer) on a stage-1 quick run's cached features."""
+    """CPU minutes: a VAE of width 128 (2 layers per transformer) on a stage-1 quick run's cached features, 600 steps
+    (on the 40-clip quick data the held-out angle error was lowest near step 500 and rose after: 7.7 degrees at 500,
+    8.3 at 1,500 while the training error fell to 3.5; docs/experiments/2026-12-16-stage2.md)."""
     return Stage2Config(
-        trainer=TrainerConfig(steps=1500, lr=5e-4, batch_clips=8, log_every=10, image_every=0, checkpoint_every=250, eval_every=500,
+        trainer=TrainerConfig(steps=600, lr=5e-4, batch_clips=8, log_every=10, image_every=0, checkpoint_every=200, eval_every=300,
                               seed=0, grad_clip=1.0, max_bad_steps=10),
         model=MotionVAEConfig(width=128, layers=2, heads=4, feedforward=256),
     )
