@@ -1,4 +1,4 @@
-"""Issue 5's stage-1 benchmark: the quick preset on a 48-clip `render dataset` set of the built-in animal.
+"""Issue 5's stage-1 benchmark (and issue 15's stage 2 after it): the quick presets on a 48-clip `render dataset` set of the built-in animal.
 
 The command line of the README (`render dataset`, then `train --config quick`), run as subprocesses;
 the held-out IoU comes from the run's summary (`Stage1Task.evaluate`: the refined prediction, with
@@ -33,3 +33,25 @@ def test_quick_preset_reaches_the_issue_iou_in_30_minutes(tmp_path):
     assert result["frames"] == 80
     assert result["mask_iou"] >= 0.80 and seconds < 1800
     assert result["mask_iou_network"] < result["mask_iou"]
+    summary = json.loads((run / "summary.json").read_text())
+    print(f"stage 1 quick: skipped (non-finite) steps {summary.get('bad_steps', [])}")
+    assert len(summary.get("bad_steps", [])) <= 10  # more stops the run (trainer.max_bad_steps of the preset)
+
+    # issue 15: stage 2 quick on the same run and data, then the held-out evaluation
+    stage2 = tmp_path / "stage2"
+    start = time.monotonic()
+    trained = subprocess.run(cli + ["train", "--config", "stage2-quick", "--init", str(run), "--data", str(data), "--out", str(stage2),
+                                    "--quiet"], capture_output=True, text=True, timeout=1800)
+    seconds = time.monotonic() - start
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    evaluated = subprocess.run(cli + ["evaluate", "--run", str(stage2), "--data", str(data), "--json", "--quiet"],
+                               capture_output=True, text=True, timeout=900)
+    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    report = json.loads(evaluated.stdout.strip().splitlines()[-1])
+    print(evaluated.stdout)
+    print(f"stage 2 quick: {seconds:.0f} s")
+    assert seconds < 1200  # issue 15: under 20 minutes on 2 cores
+    generation = report["generation"]
+    assert generation["generated"]["mcd"] < 0.5 * generation["random"]["mcd"]
+    assert generation["generated"]["diversity"] > 0.02  # it moves (the rest pose: 0)
+    assert report["chain"]["max_seam_step_deg"] <= report["chain"]["max_inside_step_deg"]
