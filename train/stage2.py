@@ -388,8 +388,6 @@ class Stage2Task(TrainTask):
             value = getattr(config.losses, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"losses.{name} must be a finite number >= 0, got {value}")
-        if config.model.variant == "per_frame" and config.losses.kl:
-            config.losses.kl = 0.0  # no latent, no KL
         if config.losses.teacher == 0 and config.losses.render == 0:
             raise InputError("losses.teacher and losses.render are both 0: nothing would train the VAE")
         self.frozen = load_stage1(config.init)
