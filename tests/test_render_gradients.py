@@ -203,7 +203,9 @@ def test_every_frame_of_a_batch_gets_its_own_gradient(engine):
     assert (norms > 0.1 * norms.max()).all(), f"frames with (near) zero gradient: {norms}"
     assert (batched[0] - batched[9]).norm() > 0.1 * norms.max()  # frames differ as their poses do
     alone0 = grads(offsets[:1], 20)[0]
-    assert torch.allclose(batched[0], alone0, rtol=1e-4, atol=1e-6 * float(alone0.norm())), (batched[0], alone0)
+    # rtol 1e-3: the same samples, but Mitsuba's threads sum a 10-frame scene's contributions in another order
+    # (on a loaded 2-core machine frame 0 differed from its lone render by 1e-4 relative, the landed code too)
+    assert torch.allclose(batched[0], alone0, rtol=1e-3, atol=1e-6 * float(alone0.norm())), (batched[0], alone0)
     for b in (4, 9):
         if engine == "per_frame":
             alone = grads(offsets[b : b + 1], 20 + 2 * b)[0]
