@@ -279,6 +279,19 @@ def _clip_folders(data_dir: Path, cfg: Stage1DataConfig) -> list[Path]:
     return sequence_folders(root)
 
 
+def split_clip_folders(data_dir: Path, cfg) -> tuple[list[Path], list[Path]]:
+    """(training, held-out) clip folders of DATA: the last `cfg.heldout_clips` (sorted by name) held out, at most
+    `cfg.max_train_clips` of the others (a data config with clips_subdir, heldout_clips and max_train_clips)."""
+    folders = _clip_folders(Path(data_dir), cfg)
+    heldout = folders[len(folders) - cfg.heldout_clips:] if cfg.heldout_clips > 0 else []
+    train = folders[: len(folders) - len(heldout)]
+    if cfg.max_train_clips is not None:
+        train = train[: cfg.max_train_clips]
+    if not train:
+        raise InputError(f"no training clips: {len(folders)} clip folders, {cfg.heldout_clips} held out", data_dir)
+    return train, heldout
+
+
 def _pixels(batch_tensor: torch.Tensor) -> torch.Tensor:
     """[N, K, C, R, R] -> [N K, C, R, R]."""
     return batch_tensor.reshape((-1,) + batch_tensor.shape[2:])
@@ -333,13 +346,7 @@ class Stage1Task(TrainTask):
         from ponymitsuba.data.clips import ClipDataConfig, ClipDataset
 
         cfg = self.config.data
-        folders = _clip_folders(Path(data_dir), cfg)
-        heldout = folders[len(folders) - cfg.heldout_clips:] if cfg.heldout_clips > 0 else []
-        train = folders[: len(folders) - len(heldout)]
-        if cfg.max_train_clips is not None:
-            train = train[: cfg.max_train_clips]
-        if not train:
-            raise InputError(f"no training clips: {len(folders)} clip folders, {cfg.heldout_clips} held out", data_dir)
+        train, heldout = split_clip_folders(Path(data_dir), cfg)
         clip_cfg = ClipDataConfig(resolution=cfg.resolution, margin=cfg.margin, clip_length=cfg.clip_length)
         train_set = _ClipSet(ClipDataset(train, clip_cfg), cfg.cache)
         heldout_set = _ClipSet(ClipDataset(heldout, clip_cfg), cfg.cache) if heldout else None

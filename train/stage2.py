@@ -413,18 +413,12 @@ class Stage2Task(TrainTask):
                               clip_step=self.config.data.clip_step)
 
     def build_datasets(self, data_dir: Path):
-        from ponymitsuba.train.stage1 import _clip_folders
+        from ponymitsuba.train.stage1 import split_clip_folders
 
         if data_dir is None:
             raise InputError("stage 2 needs --data (the clips stage 1 was trained on, or others of the same animal)")
         cfg, frames = self.config.data, self.config.model.frames
-        folders = _clip_folders(Path(data_dir), cfg)
-        heldout = folders[len(folders) - cfg.heldout_clips:] if cfg.heldout_clips > 0 else []
-        train = folders[: len(folders) - len(heldout)]
-        if cfg.max_train_clips is not None:
-            train = train[: cfg.max_train_clips]
-        if not train:
-            raise InputError(f"no training clips: {len(folders)} clip folders, {cfg.heldout_clips} held out", data_dir)
+        train, heldout = split_clip_folders(Path(data_dir), cfg)
         clip_cfg = self.clip_config()
         root = Path(cfg.cache_dir) if cfg.cache_dir is not None else (self.run_dir or Path(data_dir))
         folder = _cache_folder(root, self.frozen, self.config.teacher, clip_cfg, Path(data_dir))
