@@ -70,7 +70,7 @@ class Camera:
             raise ValueError(f"image size must be positive, got {self.width} x {self.height}")
 
     @classmethod
-    def orbit(cls, azimuth_deg=0.0, elevation_deg=0.0, distance=DEFAULT_DISTANCE, **kwargs) -> "Camera":
+    def orbit(cls, azimuth_deg=0.0, elevation_deg=0.0, distance=DEFAULT_DISTANCE, **kwargs) -> Camera:
         return cls(look_at(orbit_position(azimuth_deg, elevation_deg, distance)), **kwargs)
 
     @property

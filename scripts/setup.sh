@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Installs everything ponymitsuba needs on a Debian/Ubuntu machine with Python >= 3.10:
+# Installs everything ponymitsuba needs on a Debian/Ubuntu machine with Python >= 3.11:
 # system libraries (libLLVM 19 for drjit's LLVM backend, the GL/X11/font
 # libraries pymeshlab's wheel links), a virtual environment in .venv, torch
 # pinned to the CPU build 2.13.0, and the package itself (editable) with its
-# test extras. Idempotent: a second run only checks.
+# test extras (pytest, and ruff for `make lint`). Idempotent: a second run only checks.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

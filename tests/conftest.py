@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from ponymitsuba.shared_data import shared_data_dir
 
 DATA = shared_data_dir()

@@ -120,11 +120,11 @@ def test_mirrored_legs_pose_the_mirror_image():
     """Exchanging and mirroring the legs' rotations poses the mirror image (x -> -x) of a symmetric animal."""
     import torch
 
+    from ponymitsuba.mesh.procedural import make_quadruped
     from ponymitsuba.rig.rotations import constrain_articulation
     from ponymitsuba.rig.skeleton import build_skeleton
     from ponymitsuba.rig.skinning import posed_joints
     from ponymitsuba.train.fit import mirrored_legs
-    from ponymitsuba.mesh.procedural import make_quadruped
 
     vertices = make_quadruped().vertices
     symmetric = np.concatenate([vertices, vertices * [-1.0, 1.0, 1.0]])

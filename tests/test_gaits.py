@@ -9,8 +9,16 @@ import pytest
 import torch
 
 from ponymitsuba.data.gaits import (
-    ANGLE_LIMITS, BONE_NAMES, GAITS, GaitParams, Motion, generate_motion, load_motion,
-    nominal_skeleton, save_motion, within_constraints,
+    ANGLE_LIMITS,
+    BONE_NAMES,
+    GAITS,
+    GaitParams,
+    Motion,
+    generate_motion,
+    load_motion,
+    nominal_skeleton,
+    save_motion,
+    within_constraints,
 )
 from ponymitsuba.errors import InputError
 from ponymitsuba.rig.skinning import posed_joints
@@ -77,13 +85,17 @@ def test_angle_limits_are_the_constraint_maps():
     assert torch.allclose(deg[8:, 1:], torch.full((12, 2), 18.0, dtype=deg.dtype))
     ok = torch.zeros(20, 3)
     assert within_constraints(ok)
-    bad = ok.clone(); bad[1, 0] = math.radians(61)
+    bad = ok.clone()
+    bad[1, 0] = math.radians(61)
     assert not within_constraints(bad)
-    bad = ok.clone(); bad[9, 1] = math.radians(19)
+    bad = ok.clone()
+    bad[9, 1] = math.radians(19)
     assert not within_constraints(bad)
-    bad = ok.clone(); bad[9, 0] = math.radians(59)  # leg flexion may go to 60
+    bad = ok.clone()
+    bad[9, 0] = math.radians(59)  # leg flexion may go to 60
     assert within_constraints(bad)
-    bad = ok.clone(); bad[3, 2] = float("nan")
+    bad = ok.clone()
+    bad[3, 2] = float("nan")
     assert not within_constraints(bad)
 
 
@@ -124,7 +136,10 @@ def test_trot_diagonal_pairs_in_phase_lateral_pairs_in_antiphase():
     for seed in SEEDS:
         m = _fine("trot", seed)
         f = {leg: _top_flexion(m, leg) for leg in range(4)}
-        c = lambda a, b: np.corrcoef(f[a], f[b])[0, 1]
+
+        def c(a, b):
+            return np.corrcoef(f[a], f[b])[0, 1]
+
         assert c(FL, BR) > 0.9 and c(FR, BL) > 0.9, seed
         assert c(FL, BL) < -0.9 and c(FR, BR) < -0.9, seed
 

@@ -95,8 +95,9 @@ def test_cli_errors_name_the_file(tmp_path, capsys):
 
 
 def test_demo_writes_a_rendered_frame(tmp_path):
-    from ponymitsuba.demo import run_demo
     from PIL import Image
+
+    from ponymitsuba.demo import run_demo
 
     paths = run_demo(tmp_path, seed=0, resolution=64, spp=4)
     frame = np.asarray(Image.open(tmp_path / "frame.png"))

@@ -7,11 +7,32 @@ import pytest
 import torch
 
 from ponymitsuba.errors import InputError
-from ponymitsuba.model.articulation import ArticulationConfig, ArticulationNetwork, BoneFeatures, bone_position_inputs, project_to_pixels, sample_feature_map
+from ponymitsuba.model.articulation import (
+    ArticulationConfig,
+    ArticulationNetwork,
+    BoneFeatures,
+    bone_position_inputs,
+    project_to_pixels,
+    sample_feature_map,
+)
 from ponymitsuba.model.deformation import DeformationConfig, ShapeDeformation
-from ponymitsuba.model.encoder import ConvEncoder, DinoEncoder, EncoderConfig, VisionTransformer, build_encoder, load_vit_weights
+from ponymitsuba.model.encoder import (
+    ConvEncoder,
+    DinoEncoder,
+    EncoderConfig,
+    VisionTransformer,
+    build_encoder,
+    load_vit_weights,
+)
 from ponymitsuba.model.encoding import harmonic_encoding
-from ponymitsuba.model.heads import AlbedoConfig, AlbedoHead, LightHead, ViewpointConfig, ViewpointHead, viewpoint_rotation
+from ponymitsuba.model.heads import (
+    AlbedoConfig,
+    AlbedoHead,
+    LightHead,
+    ViewpointConfig,
+    ViewpointHead,
+    viewpoint_rotation,
+)
 from ponymitsuba.model.per_frame import nominal_depth, select_hypothesis
 
 

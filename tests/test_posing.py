@@ -18,7 +18,13 @@ from ponymitsuba.rig.rotations import (
 )
 from ponymitsuba.rig.skeleton import build_skeleton, rest_frames
 from ponymitsuba.rig.skinning import (
-    DEFAULT_TEMPERATURE, forward_kinematics, hard_weights, lbs, pose, posed_joints, skinning_weights,
+    DEFAULT_TEMPERATURE,
+    forward_kinematics,
+    hard_weights,
+    lbs,
+    pose,
+    posed_joints,
+    skinning_weights,
 )
 
 F64 = torch.float64

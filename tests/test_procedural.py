@@ -18,7 +18,7 @@ from ponymitsuba.mesh.types import TriMesh
 SEEDS = list(range(20))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _animal(seed: int) -> TriMesh:
     """Each seed is generated once per test session."""
     return make_quadruped(seed)

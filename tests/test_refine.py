@@ -29,7 +29,9 @@ def setup():
     with torch.no_grad():
         out = model(torch.zeros(1, FRAMES, 3, RES, RES), torch.zeros(1, FRAMES, 1, RES, RES))
     chosen = out["predicted_loss"].argmin(1)
-    pick = lambda key: select_hypothesis(out[key], chosen)
+
+    def pick(key):
+        return select_hypothesis(out[key], chosen)
 
     # the target: the chosen pose turned 10 degrees about the vertical, moved 0.06 sideways, a front leg bent 25 degrees
     turn = axis_angle_to_matrix(torch.tensor([0.0, math.radians(10.0), 0.0]))
@@ -118,7 +120,10 @@ def test_evaluate_reports_the_refined_and_the_network_iou(setup):
 def test_per_clip_scale_recovers_longer_legs(setup):
     task, model, out, chosen, _, _ = setup
     stretch = torch.tensor([1.0, 1.2, 1.1])  # taller (longer legs and neck), longer body (depth can stand in for it)
-    pick = lambda key: select_hypothesis(out[key], chosen)[:, None]  # [F, 1, ...]
+
+    def pick(key):
+        return select_hypothesis(out[key], chosen)[:, None]  # [F, 1, ...]
+
     joints, rest = out["rest_joints"] * stretch, out["rest_vertices"] * stretch
     target = {"bone_transforms": forward_kinematics(joints[:, None], model.skeleton, pick("angles"))[..., :3, :],
               "rotation": pick("rotation"), "translation": pick("translation"), "rest_vertices": rest}

@@ -52,7 +52,7 @@ class DistributedContext:
         return self.rank == 0
 
     @classmethod
-    def from_environment(cls) -> "DistributedContext":
+    def from_environment(cls) -> DistributedContext:
         """Join the torchrun process group when WORLD_SIZE > 1; otherwise a single process."""
         world_size = int(os.environ.get("WORLD_SIZE", "1"))
         if world_size <= 1:

@@ -56,7 +56,14 @@ from ponymitsuba import losses as L
 from ponymitsuba.errors import InputError
 from ponymitsuba.model.motion_vae import MotionVAE, MotionVAEConfig
 from ponymitsuba.train.checkpoint import CACHE_DIR
-from ponymitsuba.train.task import ExperimentConfig, StepOutput, TrainerConfig, TrainTask, register_preset, register_task
+from ponymitsuba.train.task import (
+    ExperimentConfig,
+    StepOutput,
+    TrainerConfig,
+    TrainTask,
+    register_preset,
+    register_task,
+)
 
 __all__ = [
     "FrozenStage1", "Stage2Config", "Stage2DataConfig", "Stage2LossConfig", "Stage2Task", "TEACHERS", "load_stage1",

@@ -19,7 +19,14 @@ from typing import Literal
 
 import torch
 
-from ponymitsuba.train.task import ExperimentConfig, StepOutput, TrainerConfig, TrainTask, register_preset, register_task
+from ponymitsuba.train.task import (
+    ExperimentConfig,
+    StepOutput,
+    TrainerConfig,
+    TrainTask,
+    register_preset,
+    register_task,
+)
 
 __all__ = ["ToyConfig", "ToyDataConfig", "ToyModelConfig", "ToyTask"]
 

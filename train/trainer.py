@@ -333,7 +333,7 @@ class _Loop:
     """The optimisation loop of one `train` call, with its checkpoint and evaluation hooks."""
 
     def __init__(self, task, model, optimiser, params, loader, t: TrainerConfig, run_dir: Path, config_dict: dict,
-                 heldout_set, dist_ctx: DistributedContext, logs: "_RunLogs", progress):
+                 heldout_set, dist_ctx: DistributedContext, logs: _RunLogs, progress):
         self.task, self.model, self.optimiser, self.params, self.loader, self.t = task, model, optimiser, params, loader, t
         self.run_dir, self.config_dict, self.heldout_set, self.dist, self.logs, self.progress = run_dir, config_dict, heldout_set, dist_ctx, logs, progress
         self.last_checkpoint: Path | None = None

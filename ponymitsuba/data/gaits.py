@@ -204,7 +204,7 @@ class GaitParams:
             raise InputError(f"gait lead must be 'left' or 'right', got {self.lead!r}")
 
     @classmethod
-    def sample(cls, gait: str, seed: int, fps: float = 10.0) -> "GaitParams":
+    def sample(cls, gait: str, seed: int, fps: float = 10.0) -> GaitParams:
         """Plausible random parameters for ``gait``, deterministic in ``seed``.
 
         Speed, amplitude, head bob and tail swish are uniform in per-gait ranges,
@@ -229,7 +229,7 @@ class GaitParams:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "GaitParams":
+    def from_dict(cls, data: dict) -> GaitParams:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -360,7 +360,7 @@ class _Rig2D:
         self.foot_joint = [int(self.bones[_foot_bone(leg), 1]) for leg in range(4)]
         self.foot_rest = self.joints[self.foot_joint]  # (4, 2)
         self.ground = float(self.foot_rest[:, 1].min())
-        self.leg_length = np.array([self.length[[_top_bone(l), _mid_bone(l), _foot_bone(l)]].sum() for l in range(4)])
+        self.leg_length = np.array([self.length[[_top_bone(leg), _mid_bone(leg), _foot_bone(leg)]].sum() for leg in range(4)])
         j3 = skeleton.joints.detach().cpu().numpy()
         self.leg_length_3d = np.linalg.norm(j3[self.foot_joint] - j3[self.hip_joint], axis=-1)
 

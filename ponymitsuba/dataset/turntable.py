@@ -118,11 +118,9 @@ class _Subject:
             self._build(cfg)
 
     def _build(self, cfg: TurntableConfig) -> None:
-        from ponymitsuba.instance import prepare_instance
-        from ponymitsuba.rig.skinning import posed_joints
-
         from ponymitsuba.errors import RigError
-        from ponymitsuba.instance import load_normalised_clean
+        from ponymitsuba.instance import load_normalised_clean, prepare_instance
+        from ponymitsuba.rig.skinning import posed_joints
 
         source = cfg.mesh if cfg.mesh is not None else f"builtin:{cfg.builtin_seed}"
         try:

@@ -287,7 +287,7 @@ def _render_clip(cfg: VideoConfig, out: Path, frames: list[int] | None, progress
     return len(todo)
 
 
-def _write_ground_truth(cfg: VideoConfig, out: Path, clip: "_Clip", look: _Appearance) -> None:
+def _write_ground_truth(cfg: VideoConfig, out: Path, clip: _Clip, look: _Appearance) -> None:
     from ponymitsuba.dataset.writers import camera_record
     from ponymitsuba.mesh.landmarks import NAMES
 

@@ -7,7 +7,7 @@ Frame sizes are padded to even numbers, which yuv420p needs.
 from __future__ import annotations
 
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -17,8 +17,9 @@ coherently, then outward] -> [decimate | remesh] -> final tidy.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pymeshlab
@@ -30,7 +31,6 @@ from ponymitsuba.errors import MeshError
 from ponymitsuba.mesh.io import validate_mesh
 from ponymitsuba.mesh.meshlab import decimate, isotropic_remesh
 from ponymitsuba.mesh.types import TriMesh
-
 
 # ===================================================================== options
 
@@ -94,7 +94,7 @@ class MeshStats:
     signed_volume: float  # > 0 for a closed, outward-oriented surface
 
     @classmethod
-    def of(cls, mesh: TriMesh) -> "MeshStats":
+    def of(cls, mesh: TriMesh) -> MeshStats:
         topo = topology(mesh)
         v, f = mesh.vertices, mesh.faces
         _, counts = np.unique(_undirected_edges(f), axis=0, return_counts=True)
@@ -254,7 +254,7 @@ def clean_mesh(mesh: TriMesh, options: CleanOptions | None = None) -> CleanResul
     w = _Work(mesh.vertices, mesh.faces, np.arange(mesh.num_vertices, dtype=np.float64))
     steps: list[StepRecord] = []
 
-    def step(name: str, fn: Callable[["_Work"], tuple["_Work", str]]) -> None:
+    def step(name: str, fn: Callable[[_Work], tuple[_Work, str]]) -> None:
         nonlocal w
         new, note = fn(w)
         steps.append(StepRecord(name, len(w.v), len(new.v), len(w.f), len(new.f), note))
@@ -327,7 +327,7 @@ class _Work:
         return ms
 
     @classmethod
-    def of(cls, ms: pymeshlab.MeshSet) -> "_Work":
+    def of(cls, ms: pymeshlab.MeshSet) -> _Work:
         m = ms.current_mesh()
         v = m.vertex_matrix().astype(np.float64).reshape(-1, 3)
         f = m.face_matrix().astype(np.int64).reshape(-1, 3)
@@ -338,7 +338,7 @@ class _Work:
     def mesh(self) -> TriMesh:
         return TriMesh(self.v, self.f)
 
-    def with_faces(self, f: np.ndarray) -> "_Work":
+    def with_faces(self, f: np.ndarray) -> _Work:
         return _Work(self.v, np.ascontiguousarray(f, dtype=np.int64).reshape(-1, 3), self.ids)
 
 

@@ -111,7 +111,7 @@ class QuadrupedParams:
 
     # ------------------------------------------------------------------ API
     @classmethod
-    def sample(cls, seed: int = 0) -> "QuadrupedParams":
+    def sample(cls, seed: int = 0) -> QuadrupedParams:
         """A random plausible variation around a horse: every proportion uniform
         in a sane range (redrawn in the rare case the layout checks of
         :func:`make_quadruped` would refuse it). Deterministic in ``seed``;
@@ -194,7 +194,7 @@ class _Grid:
         self.y = axes[1][None, :, None]
         self.z = axes[2][None, None, :]
 
-    def window(self, lo: np.ndarray, hi: np.ndarray) -> tuple[tuple[slice, ...], "_Grid"]:
+    def window(self, lo: np.ndarray, hi: np.ndarray) -> tuple[tuple[slice, ...], _Grid]:
         """Index slices of the points inside [lo, hi] and a grid over just those."""
         sl = []
         for i in range(3):

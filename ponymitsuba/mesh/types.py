@@ -33,7 +33,7 @@ class TriMesh:
     def num_faces(self) -> int:
         return int(self.faces.shape[0])
 
-    def copy(self) -> "TriMesh":
+    def copy(self) -> TriMesh:
         return TriMesh(self.vertices.copy(), self.faces.copy(), self.name)
 
 

@@ -5,7 +5,15 @@ Torch only: rendering happens in the training stage, on the model's outputs.
 
 from ponymitsuba.model.articulation import ArticulationConfig, ArticulationNetwork, BoneFeatures, sample_feature_map
 from ponymitsuba.model.deformation import DeformationConfig, ShapeDeformation
-from ponymitsuba.model.encoder import ConvEncoder, DinoEncoder, EncoderConfig, EncoderOutput, VisionTransformer, build_encoder, load_vit_weights
+from ponymitsuba.model.encoder import (
+    ConvEncoder,
+    DinoEncoder,
+    EncoderConfig,
+    EncoderOutput,
+    VisionTransformer,
+    build_encoder,
+    load_vit_weights,
+)
 from ponymitsuba.model.heads import AlbedoConfig, AlbedoHead, LightHead, ViewpointConfig, ViewpointHead
 from ponymitsuba.model.per_frame import PerFrameModel, PerFrameModelConfig, select_hypothesis
 

@@ -50,7 +50,7 @@ class FrameGrads:
     albedo: np.ndarray | None
 
     @classmethod
-    def zeros_like(cls, arrays: FrameArrays) -> "FrameGrads":
+    def zeros_like(cls, arrays: FrameArrays) -> FrameGrads:
         return cls(*(None if a is None else np.zeros_like(a) for a in (arrays.vertices, arrays.light_direction, arrays.ambient, arrays.diffuse, arrays.albedo)))
 
 

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from ponymitsuba.errors import InputError
-from ponymitsuba.scenes.pbr import PbrOptions
 from ponymitsuba.scenes.camera import DEFAULT_FOV_DEG
+from ponymitsuba.scenes.pbr import PbrOptions
 
 MODES = ("mask", "shading", "pbr")
 ENGINES = ("batched", "per_frame")

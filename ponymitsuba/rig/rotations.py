@@ -25,7 +25,7 @@ completes a right-handed frame. Hence, in the bone frame:
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

@@ -19,7 +19,6 @@ rotation in that frame and xi* = 0 the rest pose. This is the public code's
 
 from __future__ import annotations
 
-
 import torch
 
 from ponymitsuba.rig.rotations import axis_angle_to_matrix, euler_xyz_to_matrix
