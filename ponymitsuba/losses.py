@@ -21,10 +21,16 @@ in units of the image size (divided by the resolution R):
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy import ndimage
+
+from ponymitsuba.errors import InputError
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -33,12 +39,16 @@ __all__ = [
     "deformation_regulariser",
     "eroded_intersection",
     "exterior_distance_transform",
+    "IMAGE_LOSS_KINDS",
+    "ImageLossSettings",
     "hypothesis_score_loss",
+    "image_loss",
     "interior_distance_transform",
     "kl_divergence",
     "mask_dt",
     "mask_inverse_dt",
     "mask_l2",
+    "ms_ssim_window",
     "rgb_l1",
     "silhouette_chamfer",
     "teacher_loss",
@@ -206,3 +216,178 @@ def interior_distance_transform(masks: torch.Tensor) -> torch.Tensor:
         padded = np.pad(mask, 1, constant_values=False)
         out[i] = ndimage.distance_transform_edt(padded)[1:-1, 1:-1] / width
     return torch.from_numpy(out.reshape(array.shape))
+
+
+# --------------------------------------------------------------------------- image losses
+
+IMAGE_LOSS_KINDS = ("l1", "l2", "charbonnier", "ssim", "ms_ssim", "gradient")
+"""The image distances `image_loss` knows (see `ImageLossSettings.kind`)."""
+IMAGE_LOSS_SPACES = ("linear", "srgb")
+IMAGE_LOSS_REGIONS = ("mask", "full")
+IMAGE_LOSS_NORMALISE = ("image", "region")
+
+
+@dataclass
+class ImageLossSettings:
+    """Which image distance `image_loss` computes, in which colour space, over which pixels.
+
+    The defaults are stage 1's RGB term as it always was (L1 of linear colours on the eroded
+    mask intersection, mean over every pixel of the crop)."""
+
+    kind: str = "l1"
+    """"l1" |d|, "l2" d^2, "charbonnier" sqrt(d^2 + eps^2) - eps, "ssim" 1 - SSIM, "ms_ssim" 1 - MS-SSIM
+    (both from pytorch-msssim, data range 1), "gradient" L1 of the finite-difference image gradients
+    (horizontal and vertical neighbours' differences)."""
+
+    space: str = "linear"
+    """Colour space the distance is taken in: "linear" (the renderer's and the data's) or "srgb"
+    (both images through the sRGB transfer function, clamped to [0, 1]: dark errors weigh more)."""
+
+    region: str = "mask"
+    """"mask": only pixels of the (eroded) intersection of the predicted and target masks count
+    (`eroded_intersection`, or the caller's `weight`); "full": the whole crop, the prediction
+    (premultiplied) and the target (straight, under its mask) both composited over `background`."""
+
+    normalise: str = "image"
+    """"image": the weighted sum divided by every pixel of the crop (the public code's: a frame's
+    term scales with the animal's area); "region": divided by the region's weight (a mean over
+    the region's pixels; `fit`'s). For SSIM kinds "region" divides 1 - SSIM by the region's
+    fraction of the crop (approximate: SSIM windows straddle the region's edge)."""
+
+    erode: int = 1
+    """Erosion (pixels) of the mask intersection (region "mask" without a caller's weight)."""
+
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Linear RGB composited behind both images for region "full"."""
+
+    charbonnier_eps: float = 1e-3
+    """eps of the Charbonnier distance (a smooth L1: quadratic below eps)."""
+
+    ssim_window: int = 11
+    """Side of SSIM's Gaussian window (odd; sigma 1.5). MS-SSIM (five scales, four halvings) takes the largest
+    odd window up to this that its coarsest scale allows (`ms_ssim_window`): 3 at 64 px, 7 at 128 px."""
+
+    def validate(self, what: str = "image loss") -> ImageLossSettings:
+        """Raise `InputError` naming the field when a name or a value is unknown; returns self."""
+        for name, allowed in (("kind", IMAGE_LOSS_KINDS), ("space", IMAGE_LOSS_SPACES), ("region", IMAGE_LOSS_REGIONS), ("normalise", IMAGE_LOSS_NORMALISE)):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise InputError(f"{what}: unknown {name} {value!r}; one of {', '.join(allowed)}")
+        if int(self.erode) < 0:
+            raise InputError(f"{what}: erode must be >= 0, got {self.erode}")
+        if not (self.charbonnier_eps > 0 and math.isfinite(self.charbonnier_eps)):
+            raise InputError(f"{what}: charbonnier_eps must be positive, got {self.charbonnier_eps}")
+        if int(self.ssim_window) < 1 or int(self.ssim_window) % 2 == 0:
+            raise InputError(f"{what}: ssim_window must be odd and >= 1, got {self.ssim_window}")
+        if len(tuple(self.background)) != 3 or not all(math.isfinite(float(b)) for b in self.background):
+            raise InputError(f"{what}: background must be three finite numbers, got {self.background!r}")
+        return self
+
+
+def _check_finite(name: str, x: torch.Tensor) -> None:
+    bad = ~torch.isfinite(x.detach())
+    if bool(bad.any()):
+        nan = int(torch.isnan(x.detach()).sum())
+        raise InputError(f"image_loss: {name} has {nan} NaN and {int(bad.sum()) - nan} infinite values (shape {list(x.shape)})")
+
+
+def srgb_encode(linear: torch.Tensor) -> torch.Tensor:
+    """The sRGB transfer function of linear values, clamped to [0, 1] (`ponymitsuba.model.encoder.srgb_encode`)."""
+    from ponymitsuba.model.encoder import srgb_encode as encode
+
+    return encode(linear)
+
+
+def ms_ssim_window(size: int, window: int = 11) -> int:
+    """The largest odd Gaussian window <= `window` that pytorch-msssim's MS-SSIM takes on a crop whose smaller side
+    is `size` (it asserts size > 16 (window - 1), for its four halvings): 3 at 64 px, 7 at 128 px, 11 from 161 px;
+    1 (no MS-SSIM possible with a real window) up to 32 px."""
+    window = int(window) if int(window) % 2 else int(window) - 1
+    while window > 1 and not size > 16 * (window - 1):
+        window -= 2
+    return max(window, 1)
+
+
+def _ssim_values(pred: torch.Tensor, target: torch.Tensor, cfg: ImageLossSettings) -> torch.Tensor:
+    """[F] SSIM or MS-SSIM (pytorch-msssim, its five scales) of [F, C, H, W] images with values in [0, 1]."""
+    import pytorch_msssim
+
+    if cfg.kind == "ssim":
+        return pytorch_msssim.ssim(pred, target, data_range=1.0, size_average=False, win_size=int(cfg.ssim_window))
+    window = ms_ssim_window(min(pred.shape[-2:]), int(cfg.ssim_window))
+    if window < 3:
+        raise InputError(f"image_loss: ms_ssim needs a crop larger than 32 px (its window >= 3 through four halvings), "
+                         f"got {list(pred.shape[-2:])}; use kind 'ssim'")
+    return pytorch_msssim.ms_ssim(pred, target, data_range=1.0, size_average=False, win_size=window)
+
+
+def image_loss(pred: torch.Tensor, target: torch.Tensor, pred_mask: torch.Tensor, target_mask: torch.Tensor,
+               settings: ImageLossSettings | None = None, *, weight: torch.Tensor | None = None, **fields) -> torch.Tensor:
+    """[F] one image distance per frame, as `settings` (any of its fields may be given by name instead).
+
+    pred [F, C, H, W]: rendered colours, premultiplied by the render's coverage (Mitsuba's, over
+    black), linear RGB; target [F, C, H, W]: the frames' linear colours (straight); pred_mask,
+    target_mask [F, H, W] in [0, 1]. weight [F, H, W] (optional, region "mask" only): the region's
+    per-pixel weights instead of `eroded_intersection(pred_mask, target_mask, settings.erode)`
+    (no gradient flows through it). Unknown names, shape mismatches and NaN or infinite inputs
+    raise `InputError`.
+
+        image_loss(pred, target, pm, tm)                              # stage 1's L1 (the defaults)
+        image_loss(pred, target, pm, tm, kind="ssim", space="srgb")   # 1 - SSIM of sRGB colours
+    """
+    if settings is None:
+        settings = ImageLossSettings()
+    if fields:
+        known = {f.name for f in dataclasses.fields(ImageLossSettings)}
+        unknown = sorted(set(fields) - known)
+        if unknown:
+            raise InputError(f"image_loss: unknown setting {', '.join(unknown)}; the settings are {', '.join(sorted(known))}")
+        settings = dataclasses.replace(settings, **fields)
+    cfg = settings.validate("image_loss")
+    if pred.dim() != 4 or pred.shape != target.shape:
+        raise InputError(f"image_loss: pred and target must both be [F, C, H, W], got {list(pred.shape)} and {list(target.shape)}")
+    frames, channels, height, width = pred.shape
+    for name, mask in (("pred_mask", pred_mask), ("target_mask", target_mask)) + ((("weight", weight),) if weight is not None else ()):
+        if tuple(mask.shape) != (frames, height, width):
+            raise InputError(f"image_loss: {name} must be [F, H, W] = {[frames, height, width]}, got {list(mask.shape)}")
+    for name, x in (("pred", pred), ("target", target), ("pred_mask", pred_mask), ("target_mask", target_mask)) + ((("weight", weight),) if weight is not None else ()):
+        _check_finite(name, x)
+
+    if cfg.region == "full":
+        colour = [float(b) for b in cfg.background]
+        background = pred.new_tensor(colour if channels == 3 else [sum(colour) / 3.0] * channels).view(1, channels, 1, 1)
+        pred = pred + (1.0 - pred_mask[:, None]) * background
+        target = target * target_mask[:, None] + (1.0 - target_mask[:, None]) * background
+        w = torch.ones_like(pred_mask)
+    else:
+        w = (eroded_intersection(pred_mask, target_mask, int(cfg.erode)) if weight is None else weight).detach().to(pred.dtype)
+    if cfg.space == "srgb":
+        pred, target = srgb_encode(pred), srgb_encode(target)
+
+    if cfg.kind in ("ssim", "ms_ssim"):
+        if cfg.region == "mask":
+            pred = target + w[:, None] * (pred - target)  # outside the region both images agree
+        loss = 1.0 - _ssim_values(pred, target, cfg)
+        if cfg.normalise == "region":
+            loss = loss / _per_frame_mean(w).clamp_min(1.0 / (height * width))
+        return loss
+    if cfg.kind == "gradient":
+        dx = ((pred[..., :, 1:] - pred[..., :, :-1]) - (target[..., :, 1:] - target[..., :, :-1])).abs()  # [F, C, H, W-1]
+        dy = ((pred[..., 1:, :] - pred[..., :-1, :]) - (target[..., 1:, :] - target[..., :-1, :])).abs()  # [F, C, H-1, W]
+        wx, wy = w[:, :, 1:] * w[:, :, :-1], w[:, 1:, :] * w[:, :-1, :]  # a difference counts where both pixels do
+        total = (dx * wx[:, None]).sum((1, 2, 3)) + (dy * wy[:, None]).sum((1, 2, 3))
+        if cfg.normalise == "image":
+            return total / (channels * height * width)
+        return total / (channels * w.sum((1, 2)).clamp_min(1.0))
+    difference = pred - target
+    if cfg.kind == "l1":
+        error = difference.abs()
+    elif cfg.kind == "l2":
+        error = difference ** 2
+    else:  # charbonnier
+        eps = float(cfg.charbonnier_eps)
+        error = (difference ** 2 + eps ** 2).sqrt() - eps
+    if cfg.normalise == "image":
+        return _per_frame_mean(error * w[:, None])  # rgb_l1's formula exactly
+    # fit's formula exactly: the channels' mean per pixel, summed over the region, over its weight
+    return (error.sum(1) * w / channels).sum((1, 2)) / w.sum((1, 2)).clamp_min(1.0)

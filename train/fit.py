@@ -156,7 +156,15 @@ class FitConfig:
     dt_weight: float = 100.0
     """Inverse distance transform, both sides (predicted outside, missed inside)."""
     rgb_weight: float = 1.0
-    """RGB L1 on the intersection of the eroded masks (0: mask-only fit, no light or albedo)."""
+    """Weight of the RGB loss, by default L1 on the intersection of the eroded masks (0: mask-only fit, no light
+    or albedo)."""
+    rgb_kind: str = "l1"
+    """Distance of the RGB loss (`losses.image_loss`): "l1", "l2", "charbonnier", "ssim", "ms_ssim" or "gradient"."""
+    rgb_space: str = "linear"
+    """Colour space of the RGB loss: "linear" or "srgb"."""
+    rgb_region: str = "mask"
+    """Pixels of the RGB loss: "mask" (where both the target and the render (coverage > 0.5), each eroded by a
+    pixel, are solid; mean over those pixels) or "full" (the whole crop, render and target over black)."""
     smooth_weight: float = 1.0
     """Temporal smoothness of the root pose and of the articulation velocities."""
     max_angle_deg: float = 90.0
@@ -199,6 +207,13 @@ class FitConfig:
             raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
         if not 0.0 < self.max_angle_deg < 180.0:
             raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
+        self.image_loss_settings()
+
+    def image_loss_settings(self):
+        """The RGB loss's `losses.ImageLossSettings` (raises `InputError` naming an unknown kind, space or region)."""
+        from ponymitsuba.losses import ImageLossSettings
+
+        return ImageLossSettings(kind=self.rgb_kind, space=self.rgb_space, region=self.rgb_region, normalise="region").validate("fit")
 
 
 # --------------------------------------------------------------------------- targets
@@ -321,9 +336,11 @@ def _image_terms(image: torch.Tensor, targets: _Targets, cfg: FitConfig, shade: 
     }
     per_frame = cfg.mask_weight * terms["mask"] + cfg.dt_weight * terms["dt"]
     if shade:
+        from ponymitsuba.losses import image_loss
+
         overlap = _erode(targets.masks) * _erode((predicted.detach() > 0.5).float())  # colour only where both are solid
-        error = (image[..., :3] - targets.images).abs().sum(-1) * overlap / 3.0
-        terms["rgb"] = error.sum((1, 2)) / overlap.sum((1, 2)).clamp_min(1.0)
+        terms["rgb"] = image_loss(image[..., :3].permute(0, 3, 1, 2), targets.images.permute(0, 3, 1, 2), predicted,
+                                  targets.masks, cfg.image_loss_settings(), weight=overlap)
         per_frame = per_frame + cfg.rgb_weight * terms["rgb"]
     return per_frame, terms
 

@@ -59,7 +59,14 @@ from ponymitsuba.model.encoder import EncoderConfig, srgb_encode
 from ponymitsuba.model.heads import AlbedoConfig, ViewpointConfig
 from ponymitsuba.model.per_frame import PerFrameModel, PerFrameModelConfig
 from ponymitsuba.model.refine import SilhouetteRefineConfig
-from ponymitsuba.train.task import ExperimentConfig, StepOutput, TrainerConfig, TrainTask, register_preset, register_task
+from ponymitsuba.train.task import (
+    ExperimentConfig,
+    StepOutput,
+    TrainerConfig,
+    TrainTask,
+    register_preset,
+    register_task,
+)
 
 __all__ = [
     "HypothesisConfig",
@@ -182,13 +189,25 @@ class Stage1LossConfig:
     """M_pred x exterior DT of the target (coverage far outside it; the public code: 0)."""
 
     rgb: float = L.DEFAULT_WEIGHTS["rgb"]
-    """RGB L1 on the intersection of the eroded masks."""
+    """Weight of the RGB loss (by default L1 on the intersection of the eroded masks)."""
+
+    rgb_kind: str = "l1"
+    """Distance of the RGB loss (`losses.image_loss`): "l1", "l2", "charbonnier", "ssim", "ms_ssim" or "gradient"."""
 
     rgb_space: str = "linear"
     """Colour space of the RGB loss: "linear" or "srgb"."""
 
+    rgb_region: str = "mask"
+    """Pixels of the RGB loss: "mask" (the eroded intersection of the predicted and target masks, mean over the whole
+    crop as the public code) or "full" (the whole crop, render and target both composited over black)."""
+
     erode: int = 1
     """Erosion (pixels) of the mask intersection for the RGB loss."""
+
+    def image_loss_settings(self) -> L.ImageLossSettings:
+        """The RGB loss's `losses.ImageLossSettings` (raises `InputError` naming an unknown kind, space or region)."""
+        return L.ImageLossSettings(kind=self.rgb_kind, space=self.rgb_space, region=self.rgb_region, erode=int(self.erode),
+                                   normalise="image").validate("losses")
 
     articulation_smooth: float = L.DEFAULT_WEIGHTS["articulation_smooth"]
     """MSE of consecutive articulation velocities over each clip."""
@@ -322,8 +341,7 @@ class Stage1Task(TrainTask):
             raise InputError("hypotheses.render_clips needs hypotheses.mode 'proxy' and a value >= 1 (the other modes render every clip)")
         if config.hypotheses.score_target not in ("classify", "regress"):
             raise InputError(f"hypotheses.score_target must be 'classify' or 'regress', got {config.hypotheses.score_target!r}")
-        if config.losses.rgb_space not in ("linear", "srgb"):
-            raise InputError(f"losses.rgb_space must be 'linear' or 'srgb', got {config.losses.rgb_space!r}")
+        config.losses.image_loss_settings()  # raises on an unknown rgb_kind, rgb_space or rgb_region
         config.refine.validate()
         self._instance = None
 
@@ -432,10 +450,7 @@ class Stage1Task(TrainTask):
             terms["mask_dt"] = L.mask_dt(pred_mask, exterior_dt)
         if self.config.render.mode == "shading" and cfg.rgb > 0:
             pred_rgb = rendered[..., :3].permute(0, 3, 1, 2)  # premultiplied; ~straight on the eroded intersection
-            target_rgb = images
-            if cfg.rgb_space == "srgb":
-                pred_rgb, target_rgb = srgb_encode(pred_rgb), srgb_encode(target_rgb)
-            terms["rgb"] = L.rgb_l1(pred_rgb, target_rgb, L.eroded_intersection(pred_mask, masks, cfg.erode))
+            terms["rgb"] = L.image_loss(pred_rgb, images, pred_mask, masks, cfg.image_loss_settings())
         return terms
 
     def step(self, model, batch, step, render_seed, want_images) -> StepOutput:
