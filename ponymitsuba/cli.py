@@ -14,6 +14,8 @@ Subcommands:
     ponymitsuba evaluate --run RUN --data DIR a stage-2 run: reconstruction, MCD, baselines, diversity, skating
     ponymitsuba ablate --init RUN --data DIR  the supp's Table 1-3 ablations (--preset quick)
     ponymitsuba bench train [--json]        stage-1 training step: seconds per step, peak RSS, Mitsuba's share
+    ponymitsuba export SOURCE --out F.glb   a generated or fitted motion on its animal as a rigged, animated glTF binary
+    ponymitsuba export --mesh MESH --motion M --out F.glb   ... on your own mesh (its vertex order kept)
 """
 
 from __future__ import annotations
@@ -152,6 +154,16 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--spp", type=int, default=16, help="samples per pixel of the MP4 frames")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_run_generate)
+
+    export = sub.add_parser("export", help="rigged, animated glTF 2.0 binary (.glb) of a generated or fitted motion (docs/export.md)")
+    export.add_argument("source", nargs="?", default=None, help="a generate output (folder or motions.json) or a fit output (folder or poses.json)")
+    export.add_argument("--mesh", default=None, help="animate this mesh instead (a file, or builtin[:SEED]); needs --motion")
+    export.add_argument("--motion", default=None, help="the motion for --mesh: motions.json, poses.json (or their folders) or a gait motion file")
+    export.add_argument("--out", required=True, help="the .glb file to write")
+    export.add_argument("--fps", type=float, default=None, help="frames per second of the animation (default: the motion's, else 10)")
+    export.add_argument("--influences", type=int, default=4, help="joint influences per vertex, a multiple of 4 (default 4; three.js reads 4)")
+    export.add_argument("--viewer", action="store_true", help="also write viewer.html beside the .glb (three.js, works offline)")
+    export.set_defaults(func=_run_export)
 
     evaluate = sub.add_parser("evaluate", help="a stage-2 run on held-out clips: reconstruction, MCD, baselines, diversity, foot skating")
     evaluate.add_argument("--run", required=True, help="the stage-2 run folder")
@@ -345,6 +357,22 @@ def _run_generate(args) -> int:
                     motions=args.motions, frames=args.frames, scale=args.scale, seed=args.seed, resolution=args.resolution,
                     spp=args.spp, show_progress=not args.quiet)
     print(f"generate: wrote {path} (meshes/ and one MP4 per motion beside it)")
+    return 0
+
+
+def _run_export(args) -> int:
+    from ponymitsuba.train.export import export_glb
+
+    summary = export_glb(args.source, args.out, mesh=args.mesh, motion=args.motion, fps=args.fps, influences=args.influences)
+    frames = ", ".join(f"{name} ({count} frames)" for name, count in zip(summary["motions"], summary["frames"]))
+    print(f"export: wrote {summary['path']}: {summary['vertices']} vertices of {summary['mesh']}, animations {frames}")
+    if args.viewer:
+        from pathlib import Path
+
+        from ponymitsuba.viewer import write_viewer
+
+        page = write_viewer([args.out], Path(args.out).parent)
+        print(f"export: wrote {page}")
     return 0
 
 
