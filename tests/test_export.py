@@ -285,7 +285,8 @@ def test_cli_exports_a_user_mesh_in_its_vertex_order(animal, tmp_path):
     motion = generate_motion(GaitParams("trot", fps=12.0), 5, animal.skeleton)
     motion_file = save_motion(tmp_path / "trot.json", motion)
     out = tmp_path / "out" / "user.glb"
-    assert main(["export", "--mesh", str(user), "--motion", str(motion_file), "--out", str(out)]) == 0
+    assert main(["export", "--mesh", str(user), "--motion", str(motion_file), "--out", str(out), "--viewer"]) == 0
+    assert "user.glb" in (tmp_path / "out" / "viewer.html").read_text()
     data = out.read_bytes()
     instance = prepare_instance(str(user), skinning="public")
     with torch.no_grad():
