@@ -322,3 +322,53 @@ def test_generated_motions_folder_checks_the_vertex_count(tmp_path):
     save_mesh(tmp_path / "meshes" / "motion_000" / "0000000.ply", mesh)
     summary = export_glb(tmp_path, tmp_path / "m.glb")
     assert summary["vertices"] == mesh.num_vertices and summary["frames"] == [2]
+
+
+def test_fit_folder_rebuilds_the_fitted_rig(tmp_path):
+    """A fit's poses.json (refined joints, temperature, proportions): the rebuilt rig poses the input mesh as the
+    fit's own `_ClipModel.vertices` did for its meshes/*.ply, and `export FIT_DIR` re-poses it within the bound."""
+    from dataclasses import asdict
+
+    from ponymitsuba.mesh.io import save_mesh
+    from ponymitsuba.mesh.types import TriMesh
+    from ponymitsuba.rig.skinning import pose
+    from ponymitsuba.train.export import _fit_mesh, export_glb
+    from ponymitsuba.train.fit import FitConfig, _ClipModel, _prepare
+
+    cfg = FitConfig()
+    instance, proportions = _prepare("builtin:0", cfg)
+    model = _ClipModel(instance, 3, refine=True, proportions=proportions)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # a fitted state: moved joints, another temperature, proportions, a pose per frame
+        model.rig.joint_offsets.copy_(0.03 * torch.randn(model.rig.joint_offsets.shape, generator=g))
+        model.rig.log_temperature.fill_(math.log(0.08))
+        model.log_scale.copy_(torch.tensor([0.1, -0.05, 0.02]))
+        model.articulation.copy_(4.0 * torch.randn(model.articulation.shape, generator=g))
+        model.root_rotation.copy_(0.5 * torch.randn(3, 3, generator=g))
+        model.root_translation.copy_(0.3 * torch.randn(3, 3, generator=g))
+        rotations = model.rotations()
+        weights_input = instance.clean.transfer_to_input(model.rig.weights(instance.rest_vertices))
+        rest_input = torch.as_tensor(instance.similarity.apply(instance.input_mesh.vertices), dtype=torch.float32)
+        posed_input = model.vertices(rest_input, weights=weights_input, rotations=rotations).double().numpy()
+        scale = model.log_scale.exp()
+        clip = {"albedo": [0.5, 0.4, 0.3], "scale": scale.tolist(), "skinning_temperature": float(model.rig.temperature()),
+                "rest_joints": (model.rig.joints() * scale).tolist()}
+    frames = [{"frame": t, "root_pose": {"axis_angle": model.root_rotation[t].tolist(), "translation": model.root_translation[t].tolist()},
+               "bone_rotations_euler_xyz": rotations[t].tolist()} for t in range(3)]
+    doc = {"config": asdict(cfg), "mesh": instance.input_mesh.name, "clip": clip, "frames": frames}
+    fit_dir = tmp_path / "fit"
+    fit_dir.mkdir()
+    (fit_dir / "poses.json").write_text(json.dumps(doc))
+    for t in range(3):
+        save_mesh(fit_dir / "meshes" / f"{t:07d}.ply", TriMesh(posed_input[t], instance.input_mesh.faces))
+
+    rebuilt = _fit_mesh(doc, fit_dir / "poses.json")
+    again = pose(torch.as_tensor(rebuilt.vertices), instance.skeleton, rotations.double(), model.root_rotation.detach().double(),
+                 model.root_translation.detach().double(), weights=torch.as_tensor(rebuilt.weights),
+                 joints=torch.as_tensor(rebuilt.joints), root_format="axis_angle").numpy()
+    size = float(np.ptp(posed_input[0], 0).max())
+    assert np.abs(again - posed_input).max() / size < 1e-5
+    summary = export_glb(fit_dir, tmp_path / "fit.glb")
+    assert summary["frames"] == [3] and summary["vertices"] == len(posed_input[0])
+    posed, _ = skin_glb((tmp_path / "fit.glb").read_bytes(), 0, 0.2)  # frame 2 at the fit's 10 fps
+    assert np.abs(posed - posed_input[2]).max() / size < TRUNCATION_BOUND
