@@ -14,6 +14,7 @@ Subcommands:
     ponymitsuba evaluate --run RUN --data DIR a stage-2 run: reconstruction, MCD, baselines, diversity, skating
     ponymitsuba ablate --init RUN --data DIR  the supp's Table 1-3 ablations (--preset quick)
     ponymitsuba bench train [--json]        stage-1 training step: seconds per step, peak RSS, Mitsuba's share
+    ponymitsuba bench shading [--out DIR]   image losses x colour spaces x light models: recovery, convergence, gradient noise and bias
     ponymitsuba export SOURCE --out F.glb   a generated or fitted motion on its animal as a rigged, animated glTF binary
     ponymitsuba export --mesh MESH --motion M --out F.glb   ... on your own mesh (its vertex order kept)
 """
@@ -195,6 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     train_bench = bench.add_parser("train", help="stage-1 quick preset: seconds per step, peak RSS, Mitsuba's share (1 clip x 10 frames, 128 px)")
     bench_train.add_arguments(train_bench)
     train_bench.set_defaults(func=bench_train.main)
+    from ponymitsuba.bench import shading as bench_shading
+
+    shading_bench = bench.add_parser("shading", help="image losses x colour spaces x light models on a rendered clip: recovery from "
+                                     "perturbed starts, steps to converge, gradient noise and bias (docs/losses.md)")
+    bench_shading.add_arguments(shading_bench)
+    shading_bench.set_defaults(func=bench_shading.main)
 
     mesh = sub.add_parser("mesh", help="instance mesh tools").add_subparsers(dest="mesh_command", required=True)
     clean = mesh.add_parser("clean", help="clean a mesh and print what changed")

@@ -1,0 +1,442 @@
+"""`ponymitsuba bench shading`: which image loss recovers a clip best, under each light model.
+
+A clip of the built-in animal (a gallop, known root pose, bone rotations, albedo and light) is
+rendered with many samples under each light model ("shading": the Lambertian + ambient model
+the training uses; "pbr": Mitsuba's path tracer with shadows, sun and uniform sky). For each
+(light model x image loss x colour space), `starts` perturbed copies of the truth are fitted
+back with Adam through `losses.image_loss` alone (region "full" by default: the composited
+colour carries the silhouette's gradient too, also in "pbr" whose alpha has none), and:
+
+* errors against the truth at the end: posed vertices (mean distance, mesh units; the animal is
+  about 2 long), root rotation (deg), bone rotations (mean |Euler difference|, deg), albedo
+  (mean |linear difference|), light direction (deg; "shading" only: "pbr" does not
+  differentiate its light in this version of the bridge, so there the light stays the truth);
+* steps and seconds to converge: the first step at which the mean over the fitted groups of
+  (error / error at the start) falls to `converge_fraction` (None: not within the steps);
+* gradient noise at the first start: sqrt(sum of the per-parameter variances over `seeds`
+  render seeds) / |mean gradient|, the gradient over every fitted parameter;
+* gradient bias: |mean gradient over the seeds - high-sample reference gradient| / |reference|
+  (the reference: `ref_spp` samples per pixel and 16x the silhouette samples; with few seeds
+  the mean's own noise, about noise / sqrt(seeds), is part of this figure).
+
+Written under --out: shading_bench.json, shading_bench.md and plots (convergence.png,
+final_errors.png, noise_bias.png).
+
+    ponymitsuba bench shading --out out/bench-shading
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from ponymitsuba.errors import InputError
+
+LIGHT_MODELS = ("shading", "pbr")
+
+
+@dataclass
+class ShadingBenchConfig:
+    """Size of the shading benchmark (the defaults run in about 20 minutes on 2 shared cores)."""
+
+    models: tuple[str, ...] = LIGHT_MODELS
+    """Light models the clip is rendered and fitted with: "shading" and / or "pbr"."""
+    kinds: tuple[str, ...] = ("l1", "l2", "charbonnier", "ssim", "ms_ssim", "gradient")
+    """Image losses (`losses.ImageLossSettings.kind`)."""
+    spaces: tuple[str, ...] = ("linear", "srgb")
+    """Colour spaces of the losses."""
+    region: str = "full"
+    """Pixels of the loss ("full" or "mask", `losses.ImageLossSettings.region`)."""
+    frames: int = 2
+    """Frames of the clip (gallop phases evenly spaced over its cycle)."""
+    resolution: int = 64
+    """Image side in pixels."""
+    steps: int = 30
+    """Adam steps of each fit."""
+    starts: int = 2
+    """Perturbed starts fitted per combination (errors and times are their means)."""
+    seeds: int = 4
+    """Render seeds of the gradient noise and bias estimate."""
+    spp: int = 4
+    """Samples per pixel of the fits (primal and gradient)."""
+    target_spp: int = 64
+    """Samples per pixel of the ground-truth images."""
+    ref_spp: int = 64
+    """Samples per pixel of the reference gradient (bias)."""
+    root_deg: float = 8.0
+    """Perturbation of the root rotation: this angle about a random axis, per frame."""
+    translation: float = 0.05
+    """Standard deviation of the root translation's perturbation (mesh units)."""
+    bone_deg: float = 8.0
+    """Standard deviation of the bone Euler angles' perturbation (degrees)."""
+    albedo_logit: float = 0.5
+    """Standard deviation of the albedo's perturbation in logit space."""
+    light_deg: float = 20.0
+    """Perturbation of the light direction (degrees about a random axis; "shading" only)."""
+    lr: float = 0.02
+    """Adam learning rate (radians, mesh units, logits)."""
+    converge_fraction: float = 0.4
+    """Converged: the mean relative error of the fitted groups at or below this."""
+    seed: int = 0
+    """Seed of the perturbations and the render seeds."""
+
+    def validate(self) -> None:
+        from ponymitsuba.losses import IMAGE_LOSS_KINDS, IMAGE_LOSS_REGIONS, IMAGE_LOSS_SPACES
+
+        for name, values, allowed in (("models", self.models, LIGHT_MODELS), ("kinds", self.kinds, IMAGE_LOSS_KINDS),
+                                      ("spaces", self.spaces, IMAGE_LOSS_SPACES), ("region", (self.region,), IMAGE_LOSS_REGIONS)):
+            unknown = [v for v in values if v not in allowed]
+            if unknown or not values:
+                raise InputError(f"bench shading: {name} {list(values)}: unknown {unknown}; one of {', '.join(allowed)}")
+        for name in ("frames", "resolution", "starts", "seeds", "spp", "target_spp", "ref_spp"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"bench shading: {name} must be >= 1, got {getattr(self, name)}")
+        if int(self.steps) < 0:
+            raise InputError(f"bench shading: steps must be >= 0, got {self.steps}")
+
+
+# --------------------------------------------------------------------------- the clip
+
+
+@dataclass
+class _Truth:
+    rotations: torch.Tensor  # [F, 20, 3] bone Euler angles
+    root_rotation: torch.Tensor  # [F, 3] axis-angle
+    root_translation: torch.Tensor  # [F, 3]
+    albedo: torch.Tensor  # [3] linear
+    light: torch.Tensor  # [3] unit, towards the light (world)
+    ambient: float = 0.3
+    diffuse: float = 0.7
+    images: dict = field(default_factory=dict)  # model -> [F, R, R, 4] target render
+
+
+class _Clip:
+    """The built-in animal galloping past the camera, with every quantity of its render known."""
+
+    def __init__(self, cfg: ShadingBenchConfig):
+        from ponymitsuba.data.gaits import GaitParams, generate_motion
+        from ponymitsuba.instance import builtin_instance
+        from ponymitsuba.scenes.camera import Camera
+
+        self.instance = builtin_instance(0, skinning="public")
+        frames = int(cfg.frames)
+        # a right-lead gallop at evenly spaced phases of its cycle (the gait library's poses)
+        rotations = torch.stack([generate_motion(GaitParams(gait="gallop", phase=k / frames, lead="right"), 1, self.instance.skeleton).rotations[0]
+                                 for k in range(frames)]).float()
+        root = torch.zeros(frames, 3)
+        root[:, 1] = torch.linspace(1.3, 1.7, frames)  # about side-on, turning a little
+        self.truth = _Truth(rotations=rotations, root_rotation=root, root_translation=torch.zeros(frames, 3),
+                            albedo=torch.tensor([0.55, 0.40, 0.28]), light=torch.nn.functional.normalize(torch.tensor([0.4, 0.8, 0.5]), dim=0))
+        self.faces = torch.as_tensor(self.instance.mesh.faces)
+        self.cameras = torch.tensor(Camera.orbit(0.0, 10.0, 6.5).world_to_camera, dtype=torch.float32).expand(frames, 4, 4).contiguous()
+        self.frames = frames
+
+    def vertices(self, rotations, root_rotation, root_translation) -> torch.Tensor:
+        return self.instance.pose(rotations, root_rotation, root_translation).float()
+
+    def render(self, model: str, resolution: int, spp: int, seed: int, rotations, root_rotation, root_translation, albedo, light,
+               silhouette_samples: int = 4096) -> torch.Tensor:
+        """[F, R, R, 4] premultiplied linear colour + alpha."""
+        from ponymitsuba.render import Lights, RenderSettings, render
+
+        settings = RenderSettings(width=resolution, height=resolution, mode=model, spp=spp, spp_grad=spp, seed=seed,
+                                  silhouette_samples=silhouette_samples)
+        vertices = self.vertices(rotations, root_rotation, root_translation)
+        lights = Lights(direction=light, ambient=torch.tensor(self.truth.ambient), diffuse=torch.tensor(self.truth.diffuse))
+        return render(vertices, self.faces, self.cameras, lights, albedo.expand(vertices.shape[1], 3), settings)
+
+
+# --------------------------------------------------------------------------- fitting
+
+
+def _axis_angle_matrix(v: torch.Tensor) -> torch.Tensor:
+    from scipy.spatial.transform import Rotation
+
+    return torch.tensor(Rotation.from_rotvec(v.detach().double().reshape(-1, 3).numpy()).as_matrix()).reshape(*v.shape[:-1], 3, 3)
+
+
+def _rotation_angle_deg(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Mean geodesic angle between the axis-angle rotations a, b [..., 3]."""
+    relative = _axis_angle_matrix(a).transpose(-1, -2) @ _axis_angle_matrix(b)
+    cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    return float(torch.rad2deg(torch.arccos(cos)).mean())
+
+
+def _random_rotation(count: int, angle_deg: float, generator: torch.Generator) -> torch.Tensor:
+    axes = torch.nn.functional.normalize(torch.randn(count, 3, generator=generator), dim=-1)
+    return axes * math.radians(angle_deg)
+
+
+def _compose_axis_angle(delta: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+    from scipy.spatial.transform import Rotation
+
+    out = Rotation.from_rotvec(delta.double().numpy()) * Rotation.from_rotvec(base.double().numpy())
+    return torch.tensor(out.as_rotvec(), dtype=torch.float32)
+
+
+class _Params(torch.nn.Module):
+    def __init__(self, truth: _Truth, cfg: ShadingBenchConfig, model: str, generator: torch.Generator):
+        super().__init__()
+        frames = truth.rotations.shape[0]
+        self.root_rotation = torch.nn.Parameter(_compose_axis_angle(_random_rotation(frames, cfg.root_deg, generator), truth.root_rotation))
+        self.root_translation = torch.nn.Parameter(truth.root_translation + cfg.translation * torch.randn(frames, 3, generator=generator))
+        self.rotations = torch.nn.Parameter(truth.rotations + math.radians(cfg.bone_deg) * torch.randn(truth.rotations.shape, generator=generator))
+        albedo_logit = torch.logit(truth.albedo) + cfg.albedo_logit * torch.randn(3, generator=generator)
+        self.albedo_raw = torch.nn.Parameter(albedo_logit)
+        light = _compose_axis_angle(_random_rotation(1, cfg.light_deg, generator), torch.zeros(1, 3))
+        direction = (_axis_angle_matrix(light)[0].float() @ truth.light) if model == "shading" else truth.light.clone()
+        self.light = torch.nn.Parameter(direction, requires_grad=model == "shading")
+
+    def albedo(self) -> torch.Tensor:
+        return torch.sigmoid(self.albedo_raw)
+
+    def direction(self) -> torch.Tensor:
+        return torch.nn.functional.normalize(self.light, dim=0)
+
+    def groups(self) -> dict[str, list[torch.nn.Parameter]]:
+        groups = {"root": [self.root_rotation, self.root_translation], "bones": [self.rotations], "albedo": [self.albedo_raw]}
+        if self.light.requires_grad:
+            groups["light"] = [self.light]
+        return groups
+
+    def errors(self, clip: _Clip) -> dict[str, float]:
+        truth = clip.truth
+        with torch.no_grad():
+            vertices = clip.vertices(self.rotations, self.root_rotation, self.root_translation)
+            true_vertices = clip.vertices(truth.rotations, truth.root_rotation, truth.root_translation)
+            out = {
+                "vertex": float((vertices - true_vertices).norm(dim=-1).mean()),
+                "root_deg": _rotation_angle_deg(self.root_rotation, truth.root_rotation),
+                "translation": float((self.root_translation - truth.root_translation).norm(dim=-1).mean()),
+                "bones_deg": float(torch.rad2deg((self.rotations - truth.rotations).abs()).mean()),
+                "albedo": float((self.albedo() - truth.albedo).abs().mean()),
+            }
+            if self.light.requires_grad:
+                out["light_deg"] = float(torch.rad2deg(torch.arccos((self.direction() @ truth.light).clamp(-1.0, 1.0))))
+        return out
+
+
+def _relative_error(errors: dict, start: dict) -> float:
+    ratios = [errors[k] / start[k] for k in ("vertex", "albedo", "light_deg") if k in errors and start.get(k, 0.0) > 0]
+    return float(sum(ratios) / len(ratios)) if ratios else 0.0
+
+
+def _loss(clip: _Clip, params: _Params, model: str, settings, spp: int, seed: int, resolution: int, silhouette_samples: int = 4096) -> torch.Tensor:
+    from ponymitsuba.losses import image_loss
+
+    image = clip.render(model, resolution, spp, seed, params.rotations, params.root_rotation, params.root_translation, params.albedo(),
+                        params.direction(), silhouette_samples)
+    target = clip.truth.images[model]
+    return image_loss(image[..., :3].permute(0, 3, 1, 2), target[..., :3].permute(0, 3, 1, 2), image[..., 3], target[..., 3], settings).mean()
+
+
+def _gradient(clip, params, model, settings, spp, seed, resolution, silhouette_samples=4096) -> torch.Tensor:
+    tensors = [p for group in params.groups().values() for p in group]
+    for p in tensors:
+        p.grad = None
+    _loss(clip, params, model, settings, spp, seed, resolution, silhouette_samples).backward()
+    return torch.cat([p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel()) for p in tensors]).double()
+
+
+def _gradient_stats(clip, params, model, settings, cfg: ShadingBenchConfig, base_seed: int) -> dict:
+    grads = torch.stack([_gradient(clip, params, model, settings, cfg.spp, base_seed + 7919 * s, cfg.resolution) for s in range(int(cfg.seeds))])
+    reference = _gradient(clip, params, model, settings, cfg.ref_spp, base_seed + 104729, cfg.resolution, silhouette_samples=16 * 4096)
+    mean = grads.mean(0)
+    variance = grads.var(0, unbiased=True) if grads.shape[0] > 1 else torch.zeros_like(mean)
+    return {
+        "grad_noise": float(variance.sum().sqrt() / mean.norm().clamp_min(1e-30)),
+        "grad_bias": float((mean - reference).norm() / reference.norm().clamp_min(1e-30)),
+        "grad_cosine": float(torch.nn.functional.cosine_similarity(mean, reference, dim=0)),
+    }
+
+
+def _fit(clip: _Clip, cfg: ShadingBenchConfig, model: str, settings, start: int, seed: int) -> dict:
+    generator = torch.Generator().manual_seed(seed)
+    params = _Params(clip.truth, cfg, model, generator)
+    optimiser = torch.optim.Adam([{"params": group, "lr": cfg.lr} for group in params.groups().values()])
+    start_errors = params.errors(clip)
+    trace = [_relative_error(start_errors, start_errors)]
+    converged_step = converged_seconds = None
+    began = time.perf_counter()
+    for step in range(int(cfg.steps)):
+        optimiser.zero_grad()
+        loss = _loss(clip, params, model, settings, cfg.spp, seed * 1000 + step, cfg.resolution)
+        loss.backward()
+        optimiser.step()
+        errors = params.errors(clip)
+        trace.append(_relative_error(errors, start_errors))
+        if converged_step is None and trace[-1] <= cfg.converge_fraction:
+            converged_step, converged_seconds = step + 1, time.perf_counter() - began
+    seconds = time.perf_counter() - began
+    return {"start": start, "start_errors": start_errors, "errors": params.errors(clip), "trace": trace, "seconds": seconds,
+            "converged_step": converged_step, "converged_seconds": converged_seconds}
+
+
+def run(cfg: ShadingBenchConfig, progress=None) -> dict:
+    """Every (light model x loss x space) combination; returns the report (rows, clip, config, seconds)."""
+    from ponymitsuba.losses import ImageLossSettings
+
+    cfg.validate()
+    began = time.perf_counter()
+    clip = _Clip(cfg)
+    truth = clip.truth
+    rows = []
+    for model in cfg.models:
+        with torch.no_grad():
+            truth.images[model] = clip.render(model, cfg.resolution, cfg.target_spp, cfg.seed + 12345, truth.rotations, truth.root_rotation,
+                                              truth.root_translation, truth.albedo, truth.light)
+        for kind in cfg.kinds:
+            for space in cfg.spaces:
+                settings = ImageLossSettings(kind=kind, space=space, region=cfg.region, normalise="image").validate("bench shading")
+                combo_began = time.perf_counter()
+                fits = [_fit(clip, cfg, model, settings, s, cfg.seed * 100 + s) for s in range(int(cfg.starts))]
+                first = _Params(truth, cfg, model, torch.Generator().manual_seed(cfg.seed * 100))  # the first start, again
+                stats = _gradient_stats(clip, first, model, settings, cfg, cfg.seed * 100)
+                row = {"model": model, "kind": kind, "space": space}
+                for key in fits[0]["errors"]:
+                    row[key] = sum(f["errors"][key] for f in fits) / len(fits)
+                    row[f"{key}_start"] = sum(f["start_errors"][key] for f in fits) / len(fits)
+                done = [f for f in fits if f["converged_step"] is not None]
+                row["converged"] = f"{len(done)}/{len(fits)}"
+                row["steps_to_converge"] = sum(f["converged_step"] for f in done) / len(done) if done else None
+                row["seconds_to_converge"] = sum(f["converged_seconds"] for f in done) / len(done) if done else None
+                row["seconds_per_step"] = sum(f["seconds"] for f in fits) / max(1, sum(int(cfg.steps) for _ in fits))
+                row["relative_error"] = sum(f["trace"][-1] for f in fits) / len(fits)
+                row["trace"] = [sum(f["trace"][i] for f in fits) / len(fits) for i in range(len(fits[0]["trace"]))]
+                row.update(stats)
+                row["seconds"] = time.perf_counter() - combo_began
+                rows.append(row)
+                if progress:
+                    progress(row)
+    return {"config": dataclasses.asdict(cfg), "clip": {"animal": "builtin:0", "gait": "gallop", "frames": clip.frames, "faces": int(clip.faces.shape[0])},
+            "rows": rows, "seconds": time.perf_counter() - began}
+
+
+# --------------------------------------------------------------------------- outputs
+
+_COLUMNS = [("model", "model", "{}"), ("kind", "loss", "{}"), ("space", "space", "{}"), ("vertex", "vertex err", "{:.4f}"),
+            ("root_deg", "root deg", "{:.2f}"), ("bones_deg", "bones deg", "{:.2f}"), ("albedo", "albedo", "{:.4f}"),
+            ("light_deg", "light deg", "{:.1f}"), ("relative_error", "rel. err", "{:.3f}"), ("converged", "conv.", "{}"),
+            ("steps_to_converge", "steps", "{:.1f}"), ("seconds_to_converge", "s to conv.", "{:.1f}"), ("seconds_per_step", "s/step", "{:.2f}"),
+            ("grad_noise", "grad noise", "{:.3f}"), ("grad_bias", "grad bias", "{:.3f}"), ("grad_cosine", "cos ref", "{:.3f}")]
+
+
+def markdown_table(report: dict) -> str:
+    lines = ["| " + " | ".join(title for _, title, _ in _COLUMNS) + " |", "|" + "---|" * len(_COLUMNS)]
+    for row in report["rows"]:
+        cells = []
+        for key, _, fmt in _COLUMNS:
+            value = row.get(key)
+            cells.append("-" if value is None else fmt.format(value))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _write_plots(report: dict, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = report["rows"]
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    written = []
+    figure, axes = plt.subplots(1, len(models), figsize=(6 * len(models), 4.5), squeeze=False)
+    for ax, model in zip(axes[0], models):
+        for row in (r for r in rows if r["model"] == model):
+            ax.plot(row["trace"], label=f"{row['kind']} {row['space']}", linestyle="-" if row["space"] == "linear" else "--")
+        ax.axhline(report["config"]["converge_fraction"], color="grey", linewidth=0.8)
+        ax.set(title=f"{model}: mean relative error", xlabel="Adam step", ylabel="error / error at start", yscale="log")
+        ax.legend(fontsize=7, ncol=2)
+    figure.tight_layout()
+    figure.savefig(out / "convergence.png", dpi=110)
+    written.append("convergence.png")
+    plt.close(figure)
+
+    figure, ax = plt.subplots(figsize=(max(6, 0.5 * len(rows)), 4))
+    labels = [f"{r['model']}\n{r['kind']}\n{r['space']}" for r in rows]
+    ax.bar(range(len(rows)), [r["vertex"] for r in rows], color=["tab:blue" if r["space"] == "linear" else "tab:orange" for r in rows])
+    ax.axhline(sum(r["vertex_start"] for r in rows) / len(rows), color="grey", linewidth=0.8, label="at the start")
+    ax.set_xticks(range(len(rows)), labels, fontsize=6)
+    ax.set(ylabel="mean vertex error (mesh units)", title="final vertex error (blue: linear, orange: sRGB)")
+    ax.legend()
+    figure.tight_layout()
+    figure.savefig(out / "final_errors.png", dpi=110)
+    written.append("final_errors.png")
+    plt.close(figure)
+
+    figure, ax = plt.subplots(figsize=(6, 4.5))
+    for row in rows:
+        marker = "o" if row["model"] == "shading" else "s"
+        ax.scatter(row["grad_noise"], row["grad_bias"], marker=marker, color="tab:blue" if row["space"] == "linear" else "tab:orange")
+        ax.annotate(f"{row['kind']}", (row["grad_noise"], row["grad_bias"]), fontsize=6)
+    ax.set(xlabel="gradient noise (std / |mean|)", ylabel="gradient bias (|mean - ref| / |ref|)",
+           title="gradients at the start (o shading, s pbr; orange sRGB)", xscale="log", yscale="log")
+    figure.tight_layout()
+    figure.savefig(out / "noise_bias.png", dpi=110)
+    written.append("noise_bias.png")
+    plt.close(figure)
+    return written
+
+
+def write_outputs(report: dict, out: str | Path) -> list[str]:
+    """shading_bench.json, shading_bench.md and the plots under `out`; the names written."""
+    from ponymitsuba.io.atomic import write_text_atomic
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "shading_bench.json", json.dumps(report, indent=1))
+    cfg = report["config"]
+    header = (f"# Shading benchmark\n\n{report['clip']['frames']} frames of the built-in animal galloping, {cfg['resolution']} px, "
+              f"{cfg['steps']} Adam steps (lr {cfg['lr']}) from {cfg['starts']} perturbed starts, spp {cfg['spp']}, loss region "
+              f"{cfg['region']!r}; gradient noise and bias over {cfg['seeds']} seeds against spp {cfg['ref_spp']}. "
+              f"Errors at the end, means over the starts; run time {report['seconds']:.0f} s.\n\n")
+    write_text_atomic(out / "shading_bench.md", header + markdown_table(report) + "\n")
+    return ["shading_bench.json", "shading_bench.md"] + _write_plots(report, out)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = ShadingBenchConfig()
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--out", default="out/bench-shading", help="folder of the JSON, Markdown and plots (default out/bench-shading)")
+    parser.add_argument("--models", default=",".join(defaults.models), help="light models, comma-separated (default shading,pbr)")
+    parser.add_argument("--kinds", default=",".join(defaults.kinds), help="image losses, comma-separated (default all six)")
+    parser.add_argument("--spaces", default=",".join(defaults.spaces), help="colour spaces, comma-separated (default linear,srgb)")
+    for name in ("region", "frames", "resolution", "steps", "starts", "seeds", "spp", "target_spp", "ref_spp", "lr", "seed"):
+        value = getattr(defaults, name)
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value, help=f"(default {value})")
+
+
+def main(args: argparse.Namespace) -> int:
+    torch.set_num_threads(1)
+    cfg = ShadingBenchConfig(models=tuple(filter(None, args.models.split(","))), kinds=tuple(filter(None, args.kinds.split(","))),
+                             spaces=tuple(filter(None, args.spaces.split(","))),
+                             **{name: getattr(args, name) for name in ("region", "frames", "resolution", "steps", "starts", "seeds", "spp",
+                                                                       "target_spp", "ref_spp", "lr", "seed")})
+
+    def progress(row):
+        if not args.json:
+            print(f"  {row['model']} {row['kind']} {row['space']}: vertex error {row['vertex']:.4f} ({row['seconds']:.0f} s)", file=sys.stderr)
+
+    report = run(cfg, progress)
+    written = write_outputs(report, args.out)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(markdown_table(report))
+        print(f"{report['seconds']:.0f} s; wrote {', '.join(written)} under {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m ponymitsuba.bench.shading", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    sys.exit(main(parser.parse_args()))
