@@ -372,3 +372,56 @@ def test_fit_folder_rebuilds_the_fitted_rig(tmp_path):
     assert summary["frames"] == [3] and summary["vertices"] == len(posed_input[0])
     posed, _ = skin_glb((tmp_path / "fit.glb").read_bytes(), 0, 0.2)  # frame 2 at the fit's 10 fps
     assert np.abs(posed - posed_input[2]).max() / size < TRUNCATION_BOUND
+
+
+def test_generate_output_exports_its_own_posed_meshes(tmp_path):
+    """generate's own writer (`write_motions`, a `--mesh` subject): the GLB re-posed at each key matches the PLYs
+    it wrote, in the user's vertex order, within the truncation bound."""
+    from ponymitsuba.data.gaits import GaitParams, generate_motion
+    from ponymitsuba.mesh.io import load_mesh, save_mesh
+    from ponymitsuba.mesh.procedural import make_quadruped
+    from ponymitsuba.train.export import export_glb
+    from ponymitsuba.train.generate import subject_from_mesh, write_motions
+
+    save_mesh(tmp_path / "user.obj", make_quadruped(seed=2))
+    subject, instance = subject_from_mesh(tmp_path / "user.obj", 32)
+    angles = generate_motion(GaitParams("trot"), 3, instance.skeleton).rotations
+
+    def pose_input(a):  # as generate(..., mesh=...) does
+        return instance.pose_input(a, subject.root_rotation.expand(a.shape[0], 3), subject.root_translation.expand(a.shape[0], 3))
+
+    out = tmp_path / "gen"
+    write_motions(out, subject, [{"name": "motion_000", "angles": angles, "faces": instance.input_mesh.faces}], {"run": "none"},
+                  pose_input=pose_input, resolution=32, spp=1, show_progress=False)
+    summary = export_glb(out, tmp_path / "gen.glb")
+    assert summary["motions"] == ["motion_000"] and summary["frames"] == [3]
+    data = (tmp_path / "gen.glb").read_bytes()
+    for t in range(3):
+        written = load_mesh(out / "meshes" / "motion_000" / f"{t:07d}.ply").vertices
+        posed, _ = skin_glb(data, 0, t / 10.0)
+        assert posed.shape == written.shape
+        err = np.abs(posed - written).max() / float(np.ptp(written, 0).max())
+        assert 1e-7 < err < TRUNCATION_BOUND, (t, err)
+
+
+def test_generated_instance_subject_takes_the_stage1_skinning(tmp_path):
+    """A motions.json on the stage-1 instance: the instance and its skinning mode come from the stage-1 config
+    behind the stage-2 run named in the file."""
+    from ponymitsuba.config import apply_overrides, save_config
+    from ponymitsuba.instance import prepare_instance
+    from ponymitsuba.train.export import export_glb
+    from ponymitsuba.train.task import preset
+
+    stage1 = apply_overrides(preset("quick"), ["model.instance=builtin:1", "model.skinning=supp"])
+    save_config(tmp_path / "s1" / "config.json", stage1)
+    save_config(tmp_path / "s2" / "config.json", apply_overrides(preset("stage2-quick"), [f"init={tmp_path / 's1'}"]))
+    frames = [{"bone_rotations": [[0.0, 0.0, 0.0]] * 20, "root": {"axis_angle": [0.0, 1.0, 0.0], "translation": [0.0, 0.0, 0.0]}}]
+    doc = {"schema": "ponymitsuba motions v1", "run": str(tmp_path / "s2"), "subject": {"kind": "instance", "source": "builtin:1"},
+           "motions": [{"name": "m", "frames": frames}]}
+    (tmp_path / "motions.json").write_text(json.dumps(doc))
+    export_glb(tmp_path / "motions.json", tmp_path / "i.glb")
+    _, parts = skin_glb((tmp_path / "i.glb").read_bytes(), 0, 0.0)
+    instance = prepare_instance("builtin:1", skinning="supp")
+    index, weights = limit_influences(instance.weights.double().numpy(), 4)
+    assert np.abs(parts["positions"] - instance.mesh.vertices).max() < 1e-6
+    assert np.abs(parts["weights"] - weights).max() < 1e-6 and (parts["joints"] == index + 1)[weights > 0].all()
