@@ -267,20 +267,23 @@ def test_bad_inputs_name_the_file_and_the_problem(animal, tmp_path):
 
 
 def test_cli_exports_a_user_mesh_in_its_vertex_order(animal, tmp_path):
-    """`export --mesh MESH --motion MOTION`: the user's vertex order, posed as `Instance.pose_input` poses it."""
+    """`export --mesh MESH --motion MOTION`: the user's vertex order and colours, posed as `Instance.pose_input` poses it."""
+    import trimesh
+
     from ponymitsuba.cli import main
     from ponymitsuba.data.gaits import GaitParams, generate_motion, save_motion
     from ponymitsuba.instance import prepare_instance
-    from ponymitsuba.mesh.io import save_mesh
-    from ponymitsuba.mesh.types import TriMesh
 
     # the built-in animal as a user's file: another frame (z up, scaled) and a shuffled vertex order
     g = np.random.default_rng(0)
     perm = g.permutation(animal.mesh.num_vertices)
     inverse = np.argsort(perm)
     zup = animal.mesh.vertices[perm][:, [0, 2, 1]] * np.array([1.0, -1.0, 1.0]) * 3.0
-    user = tmp_path / "animal.obj"
-    save_mesh(user, TriMesh(zup, inverse[animal.mesh.faces]))
+    user = tmp_path / "animal.ply"  # with vertex colours (sRGB): red, the upper half yellow
+    colours = np.zeros((len(zup), 4), np.uint8)
+    colours[:, 0] = colours[:, 3] = 255
+    colours[zup[:, 2] > 1.0, 1] = 255
+    trimesh.Trimesh(zup, inverse[animal.mesh.faces], vertex_colors=colours, process=False).export(user)
     # a long-ish gait file; the GLB must keep its frame count and fps
     motion = generate_motion(GaitParams("trot", fps=12.0), 5, animal.skeleton)
     motion_file = save_motion(tmp_path / "trot.json", motion)
@@ -300,6 +303,8 @@ def test_cli_exports_a_user_mesh_in_its_vertex_order(animal, tmp_path):
     # the user's own vertex order: the rest positions are the user's vertices in the SPEC frame
     spec = instance.similarity.apply(zup)
     assert np.abs(parts["positions"] - spec).max() < 1e-5
+    colour = _accessor(gltf, parts["blob"], gltf.meshes[0].primitives[0].attributes.COLOR_0)
+    assert np.allclose(colour, colours[:, :3] / 255.0)  # the file's colours (0 and 1 are the same in linear RGB)
 
 
 def test_generated_motions_folder_checks_the_vertex_count(tmp_path):
