@@ -243,7 +243,7 @@ def test_four_influence_truncation_error_on_the_builtin_animal(animal):
     assert max(errors8) < 0.1 * max(errors)
 
 
-def test_bad_inputs_name_the_file_and_the_problem(animal, tmp_path):
+def test_bad_inputs_name_the_file_and_the_problem(animal, tmp_path, capsys):
     from ponymitsuba.train.export import export_glb
 
     mesh = SkinnedMesh(animal.mesh.vertices, animal.mesh.faces, animal.skeleton, animal.weights.double().numpy()[:-5], name="horse.obj")
@@ -264,6 +264,12 @@ def test_bad_inputs_name_the_file_and_the_problem(animal, tmp_path):
     with pytest.raises(InputError, match=r"\.glb"):
         export_glb(tmp_path / "nan.json", tmp_path / "a.gltf")
     assert not (tmp_path / "a.glb").exists()
+    from ponymitsuba.cli import main
+
+    assert main(["export", str(tmp_path / "nan.json"), "--out", str(tmp_path / "a.glb")]) == 2
+    assert "nan.json: motion 0 frame 0: bone_rotations holds NaN" in capsys.readouterr().err
+    assert main(["export", "--mesh", str(tmp_path / "none.obj"), "--motion", str(tmp_path / "nan.json"), "--out", str(tmp_path / "a.glb")]) == 2
+    assert "none.obj: no such mesh file" in capsys.readouterr().err
 
 
 def test_cli_exports_a_user_mesh_in_its_vertex_order(animal, tmp_path):

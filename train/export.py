@@ -254,11 +254,11 @@ def export_glb(source: str | os.PathLike | None = None, out: str | os.PathLike |
         raise InputError("give either SOURCE or --mesh with --motion, not both")
     if source is None and (mesh is None or motion is None):
         raise InputError("give SOURCE (a generate or fit output) or both --mesh MESH and --motion MOTION")
+    if mesh is not None and builtin_seed(mesh) is None and not Path(mesh).is_file():
+        raise InputError("no such mesh file", mesh)
     kind, path, doc, clips = read_motion_source(source if source is not None else motion, fps)
     written = None
     if mesh is not None:
-        if builtin_seed(mesh) is None and not Path(mesh).is_file():
-            raise InputError("no such mesh file", mesh)
         same = kind == "fit" and isinstance(doc.get("mesh"), str) and (
             doc["mesh"] == mesh or (builtin_seed(mesh) is None and Path(doc["mesh"]).resolve() == Path(mesh).resolve()))
         if same:
