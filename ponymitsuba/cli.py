@@ -48,11 +48,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ponymitsuba", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="smoke run: build, rig, pose and render the built-in animal")
+    demo = sub.add_parser("demo", help="the main job end to end: data, stage 1, stage 2, evaluation, a fit, generation, "
+                          "export and DIR/report.html (re-run: resumes; --smoke: one rendered frame)")
     demo.add_argument("--out", default="out", help="output folder (default out/)")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the built-in animal")
-    demo.add_argument("--resolution", type=int, default=256)
-    demo.add_argument("--spp", type=int, default=64)
+    demo.add_argument("--preset", default="quick", help="quick (under 30 minutes on 2 cores) or full")
+    demo.add_argument("--only", default=None, metavar="PHASE[,PHASE]", help="run only these phases (animal, dataset, stage1, "
+                      "stage2, evaluate, fit, generate, export, report); those before must be done")
+    demo.add_argument("--overwrite", action="store_true", help="delete an earlier demo in --out and start again")
+    demo.add_argument("--quiet", action="store_true", help="no progress bars")
+    demo.add_argument("--smoke", action="store_true", help="only build, rig, pose and render one frame of the built-in animal")
+    demo.add_argument("--seed", type=int, default=0, help="--smoke: seed of the built-in animal")
+    demo.add_argument("--resolution", type=int, default=256, help="--smoke: image size")
+    demo.add_argument("--spp", type=int, default=64, help="--smoke: samples per pixel")
     demo.set_defaults(func=_run_demo)
 
     render = sub.add_parser("render", help="render datasets").add_subparsers(dest="render_command", required=True)
@@ -411,10 +418,17 @@ def _run_ablate(args) -> int:
 
 
 def _run_demo(args) -> int:
-    from ponymitsuba.demo import run_demo
+    if args.smoke:
+        from ponymitsuba.demo import run_demo
 
-    for path in run_demo(args.out, seed=args.seed, resolution=args.resolution, spp=args.spp):
-        print(f"wrote {path}")
+        for path in run_demo(args.out, seed=args.seed, resolution=args.resolution, spp=args.spp):
+            print(f"wrote {path}")
+        return 0
+    from ponymitsuba.train.demo import format_summary, run_main_demo
+
+    only = None if args.only is None else tuple(p.strip() for p in args.only.split(",") if p.strip())
+    summary = run_main_demo(args.out, args.preset, overwrite=args.overwrite, only=only, show_progress=not args.quiet)
+    print(format_summary(summary))
     return 0
 
 
