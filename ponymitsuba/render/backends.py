@@ -33,6 +33,8 @@ class FrameArrays:
     diffuse: np.ndarray
     albedo: np.ndarray | None
     normals: np.ndarray | None = None  # (B, V, 3) host-computed normals (deterministic renders)
+    pbr: dict | None = None  # mode "pbr": per-frame light and material arrays (B, ...) by `scenes.pbr.KEY_*`
+    vertex_grad: bool = True  # mode "pbr": False skips the silhouette sampling of a vertex gradient nobody asked for
 
     @property
     def frames(self) -> int:
@@ -48,10 +50,16 @@ class FrameGrads:
     ambient: np.ndarray
     diffuse: np.ndarray
     albedo: np.ndarray | None
+    pbr: dict | None = None  # the differentiable entries of FrameArrays.pbr, same shapes
 
     @classmethod
     def zeros_like(cls, arrays: FrameArrays) -> FrameGrads:
-        return cls(*(None if a is None else np.zeros_like(a) for a in (arrays.vertices, arrays.light_direction, arrays.ambient, arrays.diffuse, arrays.albedo)))
+        grads = cls(*(None if a is None else np.zeros_like(a) for a in (arrays.vertices, arrays.light_direction, arrays.ambient, arrays.diffuse, arrays.albedo)))
+        if arrays.pbr is not None:
+            from ponymitsuba.scenes.pbr import KEY_ENV_TO_WORLD
+
+            grads.pbr = {key: np.zeros_like(value) for key, value in arrays.pbr.items() if key != KEY_ENV_TO_WORLD}
+        return grads
 
 
 def _opaque_seed(seed: int):
@@ -80,6 +88,12 @@ class PerFrameBackend:
                 self.pool.append(TrainingScene(self.key, self.faces))
         return self.pool[:frames]
 
+    def envmap_texels(self) -> np.ndarray | None:
+        """Mode "pbr": the (H, W, 3) environment map texels the scenes loaded, or None (uniform sky)."""
+        if self.key.mode != "pbr" or not self.key.pbr.has_envmap:
+            return None
+        return self._scenes(1)[0].envmap_texels
+
     def release(self, keep_frames: int | None) -> int:
         """Drop the frame slots beyond the first `keep_frames` (all: None); returns how many."""
         keep = 0 if keep_frames is None else keep_frames
@@ -88,6 +102,10 @@ class PerFrameBackend:
         return dropped
 
     def _write(self, scene, arrays: FrameArrays, b: int) -> dict:
+        if self.key.mode == "pbr":
+            normals = None if arrays.normals is None else arrays.normals[b]
+            pbr = {key: value[b] for key, value in (arrays.pbr or {}).items()}
+            return scene.set_frame(arrays.vertices[b], arrays.albedo[b], normals=normals, pbr=pbr, vertex_grad=arrays.vertex_grad)
         shading = arrays.albedo is not None
         light = (arrays.light_direction[b], arrays.ambient[b], arrays.diffuse[b]) if shading else None
         normals = None if arrays.normals is None else arrays.normals[b]
@@ -107,18 +125,26 @@ class PerFrameBackend:
         from ponymitsuba.scenes import training as keys
 
         out = FrameGrads.zeros_like(arrays)
+        ran = False
         for b, scene in enumerate(self._scenes(arrays.frames)):
             if not grad[b].any():
                 continue
             written, generation = state[b]
-            if scene.generation != generation:
+            # pbr: a frame's backward pass dispatches over the emitters, BSDFs and shapes of every
+            # scene and frees the graph it touched, including this frame's derived parameters
+            # (the sun's transform, the map's texture, the BSDF's specular, the smooth normals):
+            # write the frame again after another frame's backward pass.
+            if scene.generation != generation or (ran and self.key.mode == "pbr"):
                 written = self._write(scene, arrays, b)
+            ran = True
             for value in written.values():
                 dr.clear_grad(value)
             scene.backward(grad[b], seed=_opaque_seed(seed + 2 * b + 1), spp=spp_grad)
             out.vertices[b] = np.array(dr.grad(written[keys.KEY_VERTICES])).reshape(-1, 3)
             if self.key.mode == "pbr":
                 out.albedo[b] = np.array(dr.grad(written[keys.KEY_ALBEDO])).reshape(-1, 3)
+                for key, grad_b in (out.pbr or {}).items():
+                    grad_b[b] = np.array(dr.grad(written[key]), dtype=np.float32).reshape(grad_b.shape[1:])
             elif arrays.albedo is not None:
                 out.light_direction[b] = np.array(dr.grad(written[keys.KEY_LIGHT_DIRECTION])).reshape(3)
                 out.ambient[b] = np.array(dr.grad(written[keys.KEY_AMBIENT])).reshape(-1)[0]

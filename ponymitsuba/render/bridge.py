@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ponymitsuba.errors import InputError
+from ponymitsuba.render.pbr import PbrLight, PbrMaterial
 from ponymitsuba.scenes.camera import DEFAULT_FOV_DEG
 from ponymitsuba.scenes.pbr import PbrOptions
 
@@ -40,8 +41,8 @@ class RenderSettings:
         mode: "mask" (alpha only; colour channels equal the mask), "shading"
             (mask in alpha plus Lambertian colour, one pass) or "pbr" (path
             traced with shadows and an environment light by Mitsuba's own
-            projective integrators, see `pbr`; per-frame engine only, light
-            parameters not differentiated).
+            projective integrators, see `pbr`; per-frame engine only; light
+            and material per frame with `PbrLight` / `PbrMaterial`).
         pbr: options of the "pbr" mode.
         deterministic: compute smooth vertex normals on the host in a fixed
             order instead of Mitsuba's multi-threaded accumulation, so that a
@@ -209,7 +210,7 @@ def _warn_if_nonfinite(grads) -> None:
     when a training step then reports a NaN gradient norm with a finite loss.
     """
     named = {"vertices": grads.vertices, "light direction": grads.light_direction, "ambient": grads.ambient,
-             "diffuse": grads.diffuse, "albedo": grads.albedo}
+             "diffuse": grads.diffuse, "albedo": grads.albedo, **(getattr(grads, "pbr", None) or {})}
     parts = []
     for name, array in named.items():
         if array is None or np.isfinite(array).all():
@@ -265,9 +266,10 @@ def render(
     vertices: torch.Tensor,
     faces: torch.Tensor,
     cameras: torch.Tensor,
-    lights: Lights | None = None,
+    lights: Lights | PbrLight | None = None,
     albedo: torch.Tensor | None = None,
     settings: RenderSettings | None = None,
+    material: PbrMaterial | None = None,
 ) -> torch.Tensor:
     """Render B frames of one mesh topology.
 
@@ -276,14 +278,18 @@ def render(
         faces: [F, 3] integer vertex indices shared by every frame.
         cameras: [B, 4, 4] or [4, 4] world-to-camera rigid transforms, OpenCV
             axes (x right, y down, z forward), see `ponymitsuba.scenes.camera`.
-        lights: directional + ambient light per frame, world space.
-        albedo: [B, V, 3], [V, 3] or [3] linear RGB albedo (shading mode).
+        lights: directional + ambient light per frame, world space. Mode
+            "pbr" also takes a `PbrLight` (sun, sky or environment map); its
+            `Lights` are the sun (direction, diffuse) and the uniform sky (ambient).
+        albedo: [B, V, 3], [V, 3] or [3] linear RGB albedo (shading and pbr modes).
         settings: resolution, mode, sample counts, seed.
+        material: mode "pbr" only: the principled BSDF's parameters per frame.
 
     Returns:
         [B, H, W, 4] linear images: colour premultiplied by coverage (black
         background) and the soft mask in channel 3. Differentiable w.r.t.
-        vertices, cameras, light parameters and albedo.
+        vertices, cameras, light parameters and albedo (and, in mode "pbr",
+        every field of `PbrLight` and `PbrMaterial`).
     """
     settings = settings or RenderSettings()
     settings.validate()
@@ -293,9 +299,13 @@ def render(
     rotation = world_to_camera[:, :3, :3].to(dtype)  # [B, 3, 3]
     translation = world_to_camera[:, :3, 3].to(dtype)  # [B, 3]
     vertices_cam = vertices @ rotation.transpose(1, 2) + translation[:, None, :]  # [B, V, 3]
+    if settings.mode == "pbr":
+        return _render_pbr(vertices_cam, faces, rotation, lights, albedo, material, settings)
+    if material is not None:
+        raise InputError(f"material (a PbrMaterial) is for mode 'pbr' only, got mode {settings.mode!r}")
+    if isinstance(lights, PbrLight):
+        raise InputError(f"PbrLight is for mode 'pbr' only, got mode {settings.mode!r}; use Lights")
     direction, ambient, diffuse = _lights_tensors(lights, batch, dtype)
-    if settings.mode == "pbr" and any(t.requires_grad for t in (direction, ambient, diffuse)):
-        raise InputError("pbr mode does not differentiate light parameters: detach them, or use mode='shading'")
     direction = direction / direction.norm(dim=-1, keepdim=True)
     light_dir_cam = (rotation @ direction[:, :, None])[..., 0]  # [B, 3]
     if albedo is None:
@@ -303,3 +313,27 @@ def render(
     seed = settings.seed if settings.seed is not None else next(_seed_counter) * 1000003 % (2**31 - 1)
     backend = _backend_for(settings, faces, num_vertices)
     return _MitsubaRender.apply(vertices_cam, light_dir_cam, ambient, diffuse, albedo.to(dtype), backend, settings, int(seed))
+
+
+def _render_pbr(vertices_cam, faces, rotation, lights, albedo, material, settings) -> torch.Tensor:
+    """Mode "pbr": `render` from camera-space vertices on."""
+    from ponymitsuba.render.pbr import PbrRender, from_lights, pbr_tensors
+
+    batch, num_vertices = vertices_cam.shape[:2]
+    dtype = vertices_cam.dtype
+    if lights is None:
+        lights = PbrLight()
+    elif isinstance(lights, Lights):
+        _lights_tensors(lights, batch, dtype)  # the shading mode's checks (NaN, shapes, zero direction)
+        lights = from_lights(lights, settings.pbr)
+    elif not isinstance(lights, PbrLight):
+        raise InputError(f"lights must be Lights or PbrLight, got {type(lights).__name__}")
+    if material is not None and not isinstance(material, PbrMaterial):
+        raise InputError(f"material must be a PbrMaterial, got {type(material).__name__}")
+    if albedo is None:
+        albedo = torch.full((batch, num_vertices, 3), 0.5, dtype=dtype)
+    backend = _backend_for(settings, faces, num_vertices)
+    params = pbr_tensors(lights, material, settings.pbr, rotation, backend.envmap_texels(), dtype)
+    seed = settings.seed if settings.seed is not None else next(_seed_counter) * 1000003 % (2**31 - 1)
+    names = tuple(params)
+    return PbrRender.apply(vertices_cam, albedo.to(dtype), backend, settings, int(seed), names, *(params[name] for name in names))
