@@ -94,7 +94,26 @@ import torch
 from ponymitsuba.errors import InputError
 from ponymitsuba.io.atomic import write_text_atomic
 from ponymitsuba.rig.rotations import constrain_articulation
-from ponymitsuba.rig.skeleton import LEG_NAMES, NUM_BONES, Skeleton
+from ponymitsuba.rig.skeleton import (
+    BACK_LEFT,
+    BACK_RIGHT,
+    BACK_ROOT,
+    CHEST,
+    FRONT_LEFT,
+    FRONT_RIGHT,
+    HEAD_TIP,
+    LEG_NAMES,
+    LOINS,
+    NECK,
+    NUM_BONES,
+    TAIL_BASE,
+    TAIL_TIP,
+    WITHERS,
+    Skeleton,
+    foot_bone,
+    mid_bone,
+    top_bone,
+)
 
 __all__ = [
     "GAITS", "BONE_NAMES", "ANGLE_LIMITS", "MOTION_FORMAT", "GaitParams", "Motion",
@@ -118,23 +137,9 @@ BONE_NAMES: tuple[str, ...] = (
 ANGLE_LIMITS: torch.Tensor = constrain_articulation(torch.full((NUM_BONES, 3), 1e4, dtype=torch.float64))
 _CLIP = 0.97  # generated angles stay strictly inside the open constraint range
 
-# Legs in the skeleton order; bone indices per leg.
-FL, BL, BR, FR = 0, 1, 2, 3
+# Legs in the skeleton order (bone indices: `ponymitsuba.rig.skeleton`).
+FL, BL, BR, FR = FRONT_LEFT, BACK_LEFT, BACK_RIGHT, FRONT_RIGHT
 FRONT, BACK = (FL, FR), (BL, BR)
-HEAD_TIP, NECK, WITHERS, CHEST = 0, 1, 2, 3  # head-side spine bones, tip first
-TAIL_TIP, TAIL_BASE, LOINS, BACK_ROOT = 4, 5, 6, 7  # tail-side spine bones, tip first
-
-
-def _foot_bone(leg: int) -> int:
-    return 8 + 3 * leg
-
-
-def _mid_bone(leg: int) -> int:
-    return 9 + 3 * leg
-
-
-def _top_bone(leg: int) -> int:
-    return 10 + 3 * leg
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -319,7 +324,7 @@ def nominal_skeleton() -> Skeleton:
     for leg, att in enumerate(_NOMINAL_ATTACHMENT):
         base = 9 + 3 * leg  # foot joint
         bones += [(base + 1, base), (base + 2, base + 1), (bones[att][1], base + 2)]
-        parents += [_mid_bone(leg), _top_bone(leg), att]
+        parents += [mid_bone(leg), top_bone(leg), att]
     return Skeleton(joints=torch.tensor(_NOMINAL_JOINTS, dtype=torch.float64), bones=np.array(bones),
                     parents=np.array(parents), names=BONE_NAMES, leg_attachment=_NOMINAL_ATTACHMENT)
 
@@ -356,11 +361,11 @@ class _Rig2D:
         self.heads = heads
         self.rest_angle = _ang(tails - heads)
         self.length = np.linalg.norm(tails - heads, axis=-1)  # projected lengths
-        self.hip_joint = [int(self.bones[_top_bone(leg), 0]) for leg in range(4)]
-        self.foot_joint = [int(self.bones[_foot_bone(leg), 1]) for leg in range(4)]
+        self.hip_joint = [int(self.bones[top_bone(leg), 0]) for leg in range(4)]
+        self.foot_joint = [int(self.bones[foot_bone(leg), 1]) for leg in range(4)]
         self.foot_rest = self.joints[self.foot_joint]  # (4, 2)
         self.ground = float(self.foot_rest[:, 1].min())
-        self.leg_length = np.array([self.length[[_top_bone(leg), _mid_bone(leg), _foot_bone(leg)]].sum() for leg in range(4)])
+        self.leg_length = np.array([self.length[[top_bone(leg), mid_bone(leg), foot_bone(leg)]].sum() for leg in range(4)])
         j3 = skeleton.joints.detach().cpu().numpy()
         self.leg_length_3d = np.linalg.norm(j3[self.foot_joint] - j3[self.hip_joint], axis=-1)
 
@@ -392,7 +397,7 @@ class _Rig2D:
         forwards (hoof tucked back), the hind legs with the stifle forwards and the hock back.
         A target out of reach gets a straight leg pointing at it.
         """
-        top, mid, low = _top_bone(leg), _mid_bone(leg), _foot_bone(leg)
+        top, mid, low = top_bone(leg), mid_bone(leg), foot_bone(leg)
         l1, l2, l3 = self.length[top], self.length[mid], self.length[low]
         hip = self.hip(leg, flex, pitch, trans)
         parent = self.delta(self.attachment[leg], flex, pitch)
@@ -624,9 +629,9 @@ def _jump(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -
         f = _ramp(u - du, 0.12, 0.36) * (1.0 - _ramp(u - du, 0.62, 0.86))
         r = _bump(u - du, 0.72, 0.08)
         tuck = {
-            _top_bone(leg): (-12.0 * f - 14.0 * r) * amp,
-            _mid_bone(leg): (55.0 * f + 6.0 * r) * min(amp, 1.0),
-            _foot_bone(leg): 52.0 * f * min(amp, 1.0),
+            top_bone(leg): (-12.0 * f - 14.0 * r) * amp,
+            mid_bone(leg): (55.0 * f + 6.0 * r) * min(amp, 1.0),
+            foot_bone(leg): 52.0 * f * min(amp, 1.0),
         }
         w = np.maximum(f, r)
         for b, angle in tuck.items():
@@ -660,7 +665,7 @@ def _idle(p: GaitParams, u: np.ndarray, rig: _Rig2D, flex, side, trans, pitch) -
     for leg in range(4):
         foot = np.broadcast_to(rig.foot_rest[leg], u.shape + (2,)).copy()
         rig.solve_leg(leg, foot, flex, pitch, trans)
-        side[:, _top_bone(leg)] += -np.arcsin(np.clip(shift_x / rig.leg_length_3d[leg], -1.0, 1.0))
+        side[:, top_bone(leg)] += -np.arcsin(np.clip(shift_x / rig.leg_length_3d[leg], -1.0, 1.0))
     return shift_x
 
 

@@ -29,9 +29,8 @@ from collections.abc import Sequence
 
 import torch
 
-NUM_BONES = 20
-#: Bones that the public code's ``constrain_legs`` treats as leg bones (8 spine bones first).
-LEG_BONES: tuple[int, ...] = tuple(range(8, 20))
+from ponymitsuba.rig.skeleton import LEG_BONES  # the bones the public code's ``constrain_legs`` treats as leg bones
+
 #: Euler components of a bone: which index is which motion (see module docstring).
 FLEX_AXIS, SIDE_AXIS, TWIST_AXIS = 0, 1, 2
 

@@ -91,6 +91,36 @@ LEG_NAMES = ("front_left", "back_left", "back_right", "front_right")
 #: quadrant signs (x, z) of legs 0..3, public code's order
 LEG_QUADRANTS = ((1, 1), (1, -1), (-1, -1), (-1, 1))
 
+# Named bone indices (the module docstring's table), for the code that poses a part by hand.
+#: head-side spine bones, tip first (spine_front_4 .. spine_front_1)
+HEAD_TIP, NECK, WITHERS, CHEST = 0, 1, 2, 3
+#: tail-side spine bones, tip first (spine_back_4 .. spine_back_1); the tail is the tip bone
+TAIL_TIP, TAIL_BASE, LOINS, BACK_ROOT = 4, 5, 6, 7
+#: legs in the skeleton's (public code's) order, indices into LEG_NAMES
+FRONT_LEFT, BACK_LEFT, BACK_RIGHT, FRONT_RIGHT = 0, 1, 2, 3
+#: every leg bone (the spine's bones come first)
+LEG_BONES: tuple[int, ...] = tuple(range(NUM_SPINE_BONES, NUM_BONES))
+
+
+def foot_bone(leg: int) -> int:
+    """Bone index of leg ``leg``'s foot bone (``leg_<name>_3``, the first of its three)."""
+    return NUM_SPINE_BONES + NUM_LEG_BONES * leg
+
+
+def mid_bone(leg: int) -> int:
+    """Bone index of leg ``leg``'s middle bone (``leg_<name>_2``)."""
+    return foot_bone(leg) + 1
+
+
+def top_bone(leg: int) -> int:
+    """Bone index of leg ``leg``'s top bone (``leg_<name>_1``, the one that hangs from the spine)."""
+    return foot_bone(leg) + 2
+
+
+def leg_bones(leg: int) -> tuple[int, int, int]:
+    """Bone indices of leg ``leg``, in the skeleton's order: foot, middle, top."""
+    return foot_bone(leg), mid_bone(leg), top_bone(leg)
+
 
 def _spine_topology() -> tuple[list[tuple[int, int]], list[int], list[str]]:
     half = NUM_SPINE_BONES // 2
@@ -346,4 +376,7 @@ def build_skeleton(
 __all__ = [
     "Skeleton", "build_skeleton", "rest_frames",
     "NUM_BONES", "NUM_JOINTS", "ROOT_JOINT", "LEG_NAMES", "LEG_QUADRANTS",
+    "HEAD_TIP", "NECK", "WITHERS", "CHEST", "TAIL_TIP", "TAIL_BASE", "LOINS", "BACK_ROOT",
+    "FRONT_LEFT", "BACK_LEFT", "BACK_RIGHT", "FRONT_RIGHT", "LEG_BONES",
+    "foot_bone", "mid_bone", "top_bone", "leg_bones",
 ]
