@@ -32,7 +32,6 @@ config and runs `config.trainer.steps` optimiser steps. What it guarantees:
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import math
 import os
@@ -49,6 +48,7 @@ import torch
 from ponymitsuba.config import to_dict
 from ponymitsuba.errors import InputError, PonymitsubaError
 from ponymitsuba.io.atomic import write_text_atomic
+from ponymitsuba.seeds import derive_seed
 from ponymitsuba.train import checkpoint as ckpt
 from ponymitsuba.train.distributed import DistributedContext, check_checksums_agree, parameter_checksum, unwrap
 from ponymitsuba.train.task import ExperimentConfig, StepOutput, TrainerConfig, task_for
@@ -61,12 +61,6 @@ class NonFiniteLossError(PonymitsubaError, FloatingPointError):
 
 
 # --- seeds and data order ---------------------------------------------------------------------
-
-def derive_seed(*parts) -> int:
-    """A 31-bit seed that is a fixed function of `parts` (stable across processes and Python runs)."""
-    digest = hashlib.blake2b(repr(parts).encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") & 0x7FFFFFFF
-
 
 def render_seed(seed: int, step: int, rank: int) -> int:
     """The renderer's seed for `step` on `rank`: fits in 31 bits, identical in a resumed run."""
