@@ -17,6 +17,10 @@ in units of the image size (divided by the resolution R):
 * the exterior DT (`ClipDataset`'s `dts`): for each background pixel, the
   distance to the nearest foreground pixel; the public code's
   `mask_dt_loss = M_pred * DT_exterior` (weight 0 by default).
+
+The RGB term is `image_loss` (L1, L2, Charbonnier, SSIM / MS-SSIM, gradient-domain
+L1; linear or sRGB; on the eroded mask intersection or the whole crop), configured
+by `ImageLossSettings`; docs/losses.md is its reference.
 """
 
 from __future__ import annotations
@@ -48,9 +52,11 @@ __all__ = [
     "mask_dt",
     "mask_inverse_dt",
     "mask_l2",
+    "mask_two_sided_dt",
     "ms_ssim_window",
     "rgb_l1",
     "silhouette_chamfer",
+    "solid_overlap",
     "teacher_loss",
 ]
 
@@ -85,6 +91,25 @@ def mask_inverse_dt(pred: torch.Tensor, interior_dt: torch.Tensor) -> torch.Tens
 def mask_dt(pred: torch.Tensor, exterior_dt: torch.Tensor) -> torch.Tensor:
     """[F] mean over pixels of M_pred * DT_exterior(target): predicted coverage far from the target."""
     return _per_frame_mean(pred * exterior_dt)
+
+
+def mask_two_sided_dt(pred: torch.Tensor, exterior_dt: torch.Tensor, interior_dt: torch.Tensor) -> torch.Tensor:
+    """[F] mean over pixels of M_pred * DT_exterior + (1 - M_pred) * DT_interior: predicted coverage
+    far from the target and target left uncovered deep inside, in one mean (`fit`'s distance term,
+    both sides at one weight). Equal to `mask_dt` + `mask_inverse_dt` up to rounding (one mean of
+    the sum, not the sum of two means)."""
+    return _per_frame_mean(pred * exterior_dt + (1.0 - pred) * interior_dt)
+
+
+def solid_overlap(pred_mask: torch.Tensor, target_mask: torch.Tensor) -> torch.Tensor:
+    """[F, H, W] {0, 1}: pixels where the target (> 0.5) and the prediction (coverage > 0.5), each
+    eroded by one pixel (3 x 3; outside the image counts as inside the mask), are both solid (no
+    gradient): `fit`'s RGB region. Unlike `eroded_intersection` (the public code's: the prediction
+    counts where its coverage is > 0, the intersection is eroded, the border is background)."""
+    def erode(mask: torch.Tensor) -> torch.Tensor:  # max_pool2d pads with -inf: the border never erodes
+        return -F.max_pool2d(-mask[:, None], 3, stride=1, padding=1)[:, 0]
+
+    return erode(target_mask) * erode((pred_mask.detach() > 0.5).float())
 
 
 def eroded_intersection(pred_mask: torch.Tensor, target_mask: torch.Tensor, erode: int = 1) -> torch.Tensor:
