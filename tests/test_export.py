@@ -337,18 +337,18 @@ def test_generated_motions_folder_checks_the_vertex_count(tmp_path):
 
 def test_fit_folder_rebuilds_the_fitted_rig(tmp_path):
     """A fit's poses.json (refined joints, temperature, proportions): the rebuilt rig poses the input mesh as the
-    fit's own `_ClipModel.vertices` did for its meshes/*.ply, and `export FIT_DIR` re-poses it within the bound."""
+    fit's own `ClipModel.vertices` did for its meshes/*.ply, and `export FIT_DIR` re-poses it within the bound."""
     from dataclasses import asdict
 
     from ponymitsuba.mesh.io import save_mesh
     from ponymitsuba.mesh.types import TriMesh
     from ponymitsuba.rig.skinning import pose
     from ponymitsuba.train.export import _fit_mesh, export_glb
-    from ponymitsuba.train.fit import FitConfig, _ClipModel, _prepare
+    from ponymitsuba.train.fit import ClipModel, FitConfig, prepare_fit_instance
 
     cfg = FitConfig()
-    instance, proportions = _prepare("builtin:0", cfg)
-    model = _ClipModel(instance, 3, refine=True, proportions=proportions)
+    instance, proportions = prepare_fit_instance("builtin:0", cfg)
+    model = ClipModel(instance, 3, refine=True, proportions=proportions)
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():  # a fitted state: moved joints, another temperature, proportions, a pose per frame
         model.rig.joint_offsets.copy_(0.03 * torch.randn(model.rig.joint_offsets.shape, generator=g))

@@ -57,17 +57,17 @@ def test_poses_project_the_written_meshes_onto_the_full_frame_masks(fitted):
 def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fitted, tmp_path, monkeypatch, finish):
     """Both finalists get the coarse stage; the fine stage runs on the lower-loss one, or with
     `finish_finalists` on both before the choice."""
-    import ponymitsuba.train.fit as fit_module
+    from ponymitsuba.train.fit import Optimiser
 
     root, mesh, _ = fitted
     runs = []
-    run = fit_module._Optimiser.run
+    run = Optimiser.run
 
     def recording(self, model, params, steps, targets, *args, **kwargs):
         runs.append((steps, targets.resolution))
         return run(self, model, params, steps, targets, *args, **kwargs)
 
-    monkeypatch.setattr(fit_module._Optimiser, "run", recording)
+    monkeypatch.setattr(Optimiser, "run", recording)
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
                     coarse_steps=4, fine_steps=3, coarse_candidates=2, bone_search=False, leg_swaps=False, tail_root_search=False,
                     propagate_reach=0, finish_finalists=finish)
@@ -90,18 +90,18 @@ def test_each_start_tries_its_best_library_motions_as_candidates(fitted, tmp_pat
 
 
 def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypatch):
-    import ponymitsuba.train.fit as fit_module
+    from ponymitsuba.train.fit import schedule
 
     root, mesh, _ = fitted
     runs = []
-    fit_once = fit_module._fit_once
+    fit_once = schedule.fit_once
 
-    def recording(problem, cfg, bar):
-        model, log = fit_once(problem, cfg, bar)
-        runs.append((cfg.seed, model.root_rotation.detach().clone()))
+    def recording(ctx, bar):
+        model, log = fit_once(ctx, bar)
+        runs.append((ctx.cfg.seed, model.root_rotation.detach().clone()))
         return model, log
 
-    monkeypatch.setattr(fit_module, "_fit_once", recording)
+    monkeypatch.setattr(schedule, "fit_once", recording)
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False, coarse_candidates=1,
                     coarse_steps=4, fine_steps=2, bone_search=False, leg_swaps=False, tail_root_search=False, restarts=3, seed=5)
     log = fit_clip(root / "clip", mesh, tmp_path / "restarts", cfg, show_progress=False)["search"]
@@ -147,15 +147,44 @@ def test_mirrored_legs_pose_the_mirror_image():
 
 def _mask_targets(alpha):
     """Fit targets [T, R, R] from rendered alpha: the thresholded masks, both distance transforms
-    (as `_targets` reads them from a clip), no colour."""
+    (as `clip_targets` reads them from a clip), no colour."""
     import torch
 
     from ponymitsuba.losses import exterior_distance_transform, interior_distance_transform
-    from ponymitsuba.train.fit import _Targets
+    from ponymitsuba.train.fit import Targets
 
     masks = (alpha > 0.5).float()
     dts = torch.stack([exterior_distance_transform(masks), interior_distance_transform(masks)], 1)  # [T, 2, R, R]
-    return _Targets(masks, dts, torch.zeros(*masks.shape, 3), masks.shape[-1])
+    return Targets(masks, dts, torch.zeros(*masks.shape, 3), masks.shape[-1])
+
+
+def _side_view(cfg, resolution, frames, fov=25.0):
+    """The built-in animal in a fit context (crop camera at `resolution`) and a model of `frames`
+    frames seen from the side (its legs apart in the image)."""
+    import math
+
+    import torch
+
+    from ponymitsuba.instance import builtin_instance
+    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit import ClipModel, FitContext
+
+    instance = builtin_instance(0, skinning="public")
+    ctx = FitContext(cfg, instance, fov, world_to_camera=Camera(width=resolution, height=resolution).world_to_camera)
+    model = ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
+    with torch.no_grad():
+        model.root_rotation[:, 1] = math.pi / 2
+    return ctx, model
+
+
+def _target_alpha(ctx, model, truth, resolution):
+    """Alpha [T, R, R] of `model` posed with the Euler angles `truth` (a mask render, seed 1)."""
+    import torch
+
+    from ponymitsuba.train.fit import render_clip
+
+    with torch.no_grad():
+        return render_clip(ctx, model, model.vertices(ctx.rest, rotations=truth), resolution, False, seed=1)[..., 3]
 
 
 def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
@@ -165,30 +194,24 @@ def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
 
     import torch
 
-    from ponymitsuba.instance import builtin_instance
-    from ponymitsuba.scenes.camera import Camera
-    from ponymitsuba.train.fit import _ClipModel, _render, _search_bones
+    from ponymitsuba.rig.skeleton import FRONT_LEFT, mid_bone, top_bone
+    from ponymitsuba.train.fit import search_bones
 
     resolution, frames = 64, 2
-    instance = builtin_instance(0, skinning="public")
-    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
-    w2c = torch.tensor(Camera(width=resolution, height=resolution).world_to_camera, dtype=torch.float32)
-    cfg = FitConfig(rgb_weight=0.0)
-    model = _ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
+    hip, knee = top_bone(FRONT_LEFT), mid_bone(FRONT_LEFT)
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0), resolution, frames)
     with torch.no_grad():
-        model.root_rotation[:, 1] = math.pi / 2  # side view: the legs apart in the image
         truth = model.to_angles(model.articulation.detach()).clone()
-        truth[:, 10, 0] = math.radians(-35.0)  # front left hip, a value on the search grid
-        truth[:, 9, 0] = math.radians(25.0)  # its knee
-        target = _render(model, model.vertices(rest, rotations=truth), faces, w2c, 25.0, resolution, False, seed=1)[..., 3]
-    targets = _mask_targets(target)
+        truth[:, hip, 0] = math.radians(-35.0)  # front left hip, a value on the search grid
+        truth[:, knee, 0] = math.radians(25.0)  # its knee
+    targets = _mask_targets(_target_alpha(ctx, model, truth, resolution))
 
-    changed = _search_bones(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
+    changed = search_bones(ctx, model, targets, seed=3)
 
     found = model.to_angles(model.articulation.detach())
     assert changed["front_left"] == frames, changed
-    np.testing.assert_allclose(np.degrees(found[:, 10, 0].numpy()), -35.0, atol=0.5)
-    np.testing.assert_allclose(np.degrees(found[:, 9, 0].numpy()), 25.0, atol=0.5)
+    np.testing.assert_allclose(np.degrees(found[:, hip, 0].numpy()), -35.0, atol=0.5)
+    np.testing.assert_allclose(np.degrees(found[:, knee, 0].numpy()), 25.0, atol=0.5)
 
 
 def test_propagation_carries_a_part_from_the_frames_that_found_it_into_one_that_did_not():
@@ -200,38 +223,34 @@ def test_propagation_carries_a_part_from_the_frames_that_found_it_into_one_that_
 
     import torch
 
-    from ponymitsuba.instance import builtin_instance
-    from ponymitsuba.scenes.camera import Camera
-    from ponymitsuba.train.fit import _ClipModel, _propagate_parts, _render
+    from ponymitsuba.rig.skeleton import FRONT_LEFT, foot_bone, leg_bones, mid_bone, top_bone
+    from ponymitsuba.train.fit import propagate_parts
 
     resolution, frames, fov, astray = 64, 4, 12.0, 2
-    instance = builtin_instance(0, skinning="public")
-    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
-    w2c = torch.tensor(Camera(width=resolution, height=resolution).world_to_camera, dtype=torch.float32)
-    cfg = FitConfig(rgb_weight=0.0, propagate_reach=2)
-    model = _ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
+    leg = slice(foot_bone(FRONT_LEFT), top_bone(FRONT_LEFT) + 1)
+    assert list(range(20))[leg] == list(leg_bones(FRONT_LEFT))
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0, propagate_reach=2), resolution, frames, fov)
     with torch.no_grad():
-        model.root_rotation[:, 1] = math.pi / 2  # side view
         truth = model.to_angles(model.articulation.detach()).clone()
-        truth[:, 10] = torch.tensor([math.radians(-40.0), math.radians(7.0), math.radians(-9.0)])  # hip, with side and twist
-        truth[:, 9, 0] = math.radians(62.0)
-        truth[:, 8, 0] = math.radians(-71.0)
-        target = _render(model, model.vertices(rest, rotations=truth), faces, w2c, fov, resolution, False, seed=1)[..., 3]
+        truth[:, top_bone(FRONT_LEFT)] = torch.tensor([math.radians(-40.0), math.radians(7.0), math.radians(-9.0)])  # hip, with side and twist
+        truth[:, mid_bone(FRONT_LEFT), 0] = math.radians(62.0)
+        truth[:, foot_bone(FRONT_LEFT), 0] = math.radians(-71.0)
+        target = _target_alpha(ctx, model, truth, resolution)
         posed = model.to_raw(truth)
-        posed[astray, 8:11] = 0.0  # the leg straight in one frame
+        posed[astray, leg] = 0.0  # the leg straight in one frame
         model.articulation.copy_(posed)
     targets = _mask_targets(target)
 
-    changed = _propagate_parts(model, rest, faces, w2c, fov, targets, cfg, False, seed=3)
+    changed = propagate_parts(ctx, model, targets, seed=3)
 
     assert changed["front_left"] >= 1, changed
     found = model.articulation.detach()
     expected = model.to_raw(truth)
-    torch.testing.assert_close(found[astray, 8:11], expected[astray, 8:11])
+    torch.testing.assert_close(found[astray, leg], expected[astray, leg])
     keep = [t for t in range(frames) if t != astray]
     torch.testing.assert_close(found[keep], expected[keep])  # the frames that had it keep it (copies of it at most)
-    torch.testing.assert_close(found[:, :8], expected[:, :8])
-    torch.testing.assert_close(found[:, 11:], expected[:, 11:])
+    torch.testing.assert_close(found[:, : leg.start], expected[:, : leg.start])
+    torch.testing.assert_close(found[:, leg.stop :], expected[:, leg.stop :])
 
 
 def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():
@@ -241,62 +260,47 @@ def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():
 
     import torch
 
-    from ponymitsuba.instance import builtin_instance
-    from ponymitsuba.scenes.camera import Camera
-    from ponymitsuba.train.fit import _TAIL_BONE, _ClipModel, _render, _search_tail_root
+    from ponymitsuba.train.fit import TAIL_BONE, search_tail_root
 
     resolution, frames, offset = 96, 2, (0.0, 0.3, -0.1)
-    instance = builtin_instance(0, skinning="public")
-    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
-    w2c = torch.tensor(Camera(width=resolution, height=resolution).world_to_camera, dtype=torch.float32)
-    cfg = FitConfig(rgb_weight=0.0)
-    model = _ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
-    joint = int(instance.skeleton.bones[_TAIL_BONE][0])
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0), resolution, frames)
+    joint = int(ctx.instance.skeleton.bones[TAIL_BONE][0])
     heuristic = model.rig.base_joints[joint].clone()
     with torch.no_grad():
-        model.root_rotation[:, 1] = math.pi / 2  # side view
         truth = model.to_angles(model.articulation.detach()).clone()
-        truth[:, _TAIL_BONE, 0] = math.radians(35.0)  # on the search grid
+        truth[:, TAIL_BONE, 0] = math.radians(35.0)  # on the search grid
         model.rig.base_joints[joint] += torch.tensor(offset)
-        target = _render(model, model.vertices(rest, rotations=truth), faces, w2c, 25.0, resolution, False, seed=1)[..., 3]
+        target = _target_alpha(ctx, model, truth, resolution)
         model.rig.base_joints[joint] = heuristic
     targets = _mask_targets(target)
 
-    found = _search_tail_root(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
+    found = search_tail_root(ctx, model, targets, seed=3)
 
     assert found["offset"] == offset and found["loss"] < found["kept_loss"], found
     np.testing.assert_allclose(model.rig.base_joints[joint].numpy(), (heuristic + torch.tensor(offset)).numpy(), atol=1e-6)
-    np.testing.assert_allclose(np.degrees(model.to_angles(model.articulation.detach())[:, _TAIL_BONE, 0].numpy()), 35.0, atol=0.5)
+    np.testing.assert_allclose(np.degrees(model.to_angles(model.articulation.detach())[:, TAIL_BONE, 0].numpy()), 35.0, atol=0.5)
     assert not found["hanging_tail"]  # the built-in animal's tail sticks out
 
 
-def test_a_hanging_tail_always_leaves_the_heuristic_pivot(monkeypatch):
+def test_a_hanging_tail_always_leaves_the_heuristic_pivot():
     """With the tail taken for a hanging one, the heuristic pivot does not compete, even where
     the target was posed with it; from a moved pivot the search may go back to it."""
     import math
 
     import torch
 
-    import ponymitsuba.train.fit as fit
-    from ponymitsuba.instance import builtin_instance
-    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit import TAIL_BONE, TAIL_ROOT_OFFSETS, Targets, search_tail_root
 
     resolution, frames = 48, 1
-    instance = builtin_instance(0, skinning="public")
-    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
-    w2c = torch.tensor(Camera(width=resolution, height=resolution).world_to_camera, dtype=torch.float32)
-    cfg = FitConfig(rgb_weight=0.0)
-    model = fit._ClipModel(instance, frames, refine=False, proportions=False, max_angle_deg=cfg.max_angle_deg)
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0), resolution, frames)
     with torch.no_grad():
-        model.root_rotation[:, 1] = math.pi / 2
         truth = model.to_angles(model.articulation.detach()).clone()
-        truth[:, fit._TAIL_BONE, 0] = math.radians(35.0)  # on the search grid
-        masks = (fit._render(model, model.vertices(rest, rotations=truth), faces, w2c, 25.0, resolution, False, seed=1)[..., 3] > 0.5).float()
-    targets = fit._Targets(masks, torch.zeros(frames, 2, resolution, resolution), torch.zeros(frames, resolution, resolution, 3), resolution)
-    monkeypatch.setattr(fit, "_HANGING_TAIL_DROP", -10.0)
-    moved = fit._search_tail_root(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
-    assert moved["hanging_tail"] and moved["offset"] in fit._TAIL_ROOT_OFFSETS, moved
-    back = fit._search_tail_root(model, rest, faces, w2c, 25.0, targets, cfg, False, seed=3)
+        truth[:, TAIL_BONE, 0] = math.radians(35.0)  # on the search grid
+    masks = (_target_alpha(ctx, model, truth, resolution) > 0.5).float()
+    targets = Targets(masks, torch.zeros(frames, 2, resolution, resolution), torch.zeros(frames, resolution, resolution, 3), resolution)
+    moved = search_tail_root(ctx, model, targets, seed=3, hanging_drop=-10.0)  # every tail hangs
+    assert moved["hanging_tail"] and moved["offset"] in TAIL_ROOT_OFFSETS, moved
+    back = search_tail_root(ctx, model, targets, seed=3)
     assert back["offset"] == (0.0, 0.0, 0.0), back  # the target's own pivot wins once it may compete
 
 
@@ -323,17 +327,17 @@ def test_smooth_choice_against_brute_force():
 def test_the_fine_stage_runs_at_its_own_learning_rate(fitted, tmp_path, monkeypatch):
     """The search's rate random-walks a fitted pose (see `FitConfig.fine_lr`): the fine stage and
     the polish after it must run at `fine_lr` (articulation at `fine_lr * articulation_lr_scale`)."""
-    import ponymitsuba.train.fit as fit_module
+    from ponymitsuba.train.fit import Optimiser
 
     root, mesh, _ = fitted
     calls = []
-    original = fit_module._Optimiser.run
+    original = Optimiser.run
 
     def recording(self, model, params, steps, targets, articulate, shade):
         calls.append((steps, targets.resolution, sorted({g["lr"] for g in params})))
         return original(self, model, params, steps, targets, articulate, shade)
 
-    monkeypatch.setattr(fit_module._Optimiser, "run", recording)
+    monkeypatch.setattr(Optimiser, "run", recording)
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=1, candidates=1, candidate_steps=1, pose_library=False, coarse_candidates=1,
                     coarse_steps=2, fine_steps=3, polish_steps=2, bone_search=False, leg_swaps=False, tail_root_search=False, lr=0.05, fine_lr=0.004)
     log = fit_clip(root / "clip", mesh, tmp_path / "lr", cfg, show_progress=False)["search"]
@@ -352,7 +356,8 @@ def _ground_truth_start(clip, resolution: int):
     The clip's own instance and rig pose it with its ground-truth angles; its vertices go
     through the clip's camera to full-frame pixels, into the crop, and back out along the fit
     camera's rays at their own depth (a linear map of camera space), and each frame's root pose
-    is fitted to them by least squares. Returns the model, the fit's inputs and those vertices."""
+    is fitted to them by least squares. Returns the model, the fit's context (its config, the
+    targets at `resolution`) and those vertices."""
     import torch
     from scipy.spatial.transform import Rotation
 
@@ -362,20 +367,22 @@ def _ground_truth_start(clip, resolution: int):
 
     truth = json.loads((clip / "ground_truth.json").read_text())
     cfg = FitConfig(resolution=resolution)
-    instance, _ = fit_module._prepare(truth["source"]["mesh"], cfg)
+    instance, _ = fit_module.prepare_fit_instance(truth["source"]["mesh"], cfg)
     sequence = load_sequence(clip, ClipDataConfig(resolution=resolution))
     frames = [sequence.frame(i) for i in range(len(sequence))]
     fov = fit_module.crop_fov(cfg.frame_fov_deg, frames)
     crop = Camera(width=resolution, height=resolution, fov_deg=fov)
+    targets = fit_module.clip_targets(frames, resolution)
+    ctx = fit_module.FitContext(cfg, instance, fov, fine=targets, coarse=targets, world_to_camera=Camera(width=resolution, height=resolution).world_to_camera)
     rest = instance.rest_vertices
-    model = fit_module._ClipModel(instance, len(frames), True, False, cfg.max_angle_deg)
+    model = fit_module.ClipModel(instance, len(frames), True, False, cfg.max_angle_deg)
     with torch.no_grad():
         model.articulation.copy_(model.to_raw(torch.tensor(truth["bone_rotations_euler_xyz"], dtype=torch.float32)))
         for t, root in enumerate(truth["root_pose"]):
             model.root_rotation[t] = torch.tensor(root["axis_angle"])
             model.root_translation[t] = torch.tensor(root["translation"])
         world = model.vertices(rest).double().numpy()  # [T, V, 3] in the clip's world
-    K, targets = np.array(truth["camera"]["K"]), []
+    K, points = np.array(truth["camera"]["K"]), []
     camera_to_world = np.linalg.inv(crop.world_to_camera)
     for t, frame in enumerate(frames):
         w2c = np.array(truth["camera"]["world_to_camera_opencv"][t])
@@ -383,17 +390,17 @@ def _ground_truth_start(clip, resolution: int):
         uv = in_camera @ K.T
         uv = frame.to_crop(uv[:, :2] / uv[:, 2:])
         rays = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(crop.intrinsics).T
-        targets.append((rays * in_camera[:, 2:]) @ camera_to_world[:3, :3].T + camera_to_world[:3, 3])
-    targets = torch.tensor(np.stack(targets), dtype=torch.float32)
+        points.append((rays * in_camera[:, 2:]) @ camera_to_world[:3, :3].T + camera_to_world[:3, 3])
+    points = torch.tensor(np.stack(points), dtype=torch.float32)
     with torch.no_grad():
         model.root_rotation.zero_()
         model.root_translation.zero_()
         posed = model.vertices(rest).numpy()
         for t in range(len(frames)):
-            rotation, _ = Rotation.align_vectors(targets[t].numpy() - targets[t].numpy().mean(0), posed[t] - posed[t].mean(0))
+            rotation, _ = Rotation.align_vectors(points[t].numpy() - points[t].numpy().mean(0), posed[t] - posed[t].mean(0))
             model.root_rotation[t] = torch.tensor(rotation.as_rotvec(), dtype=torch.float32)
-        model.root_translation.copy_(targets.mean(1) - model.vertices(rest).mean(1))
-    return model, cfg, fit_module._targets(frames, resolution), fov, targets
+        model.root_translation.copy_(points.mean(1) - model.vertices(rest).mean(1))
+    return model, ctx, points
 
 
 def test_the_fine_stage_keeps_a_right_pose_where_the_search_rate_walks_away(tmp_path):
@@ -407,14 +414,12 @@ def test_the_fine_stage_keeps_a_right_pose_where_the_search_rate_walks_away(tmp_
 
     import torch
 
-    import ponymitsuba.train.fit as fit_module
     from ponymitsuba.dataset.jobs import progress_bar
-    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit import Optimiser, initial_albedo, stage_params
 
     run_video(VideoConfig(gait="trot", frames=3, resolution=96, spp=4, seed=2), tmp_path / "clip")
-    model, cfg, targets, fov, truth_vertices = _ground_truth_start(tmp_path / "clip", 64)
-    rest, faces = model.instance.rest_vertices, torch.as_tensor(model.instance.mesh.faces)
-    w2c = torch.tensor(Camera(width=64, height=64).world_to_camera, dtype=torch.float32)
+    model, ctx, truth_vertices = _ground_truth_start(tmp_path / "clip", 64)
+    cfg, targets, rest = ctx.cfg, ctx.fine, ctx.rest
 
     def error(m) -> float:
         with torch.no_grad():
@@ -422,14 +427,14 @@ def test_the_fine_stage_keeps_a_right_pose_where_the_search_rate_walks_away(tmp_
 
     assert error(model) < 0.02  # the start is the clip's pose
     with progress_bar(1, "fit", disable=True) as bar:
-        steps = fit_module._Optimiser(rest, faces, w2c, fov, cfg, bar)
+        steps = Optimiser(ctx, bar)
         with torch.no_grad():
-            model.albedo_raw.copy_(fit_module._initial_albedo(targets))
+            model.albedo_raw.copy_(initial_albedo(targets))
         steps.run(model, [{"params": [model.light_direction, model.light_raw, model.albedo_raw]}], 20, targets, True, True)
         errors = {}
         for name, lr in (("fine", cfg.fine_lr), ("search", cfg.lr)):
             walked = copy.deepcopy(model)
-            steps.run(walked, fit_module._stage_params(walked, True, True, cfg, lr=lr), 60, targets, True, True)
+            steps.run(walked, stage_params(walked, True, True, cfg, lr=lr), 60, targets, True, True)
             errors[name] = error(walked)
     print("mean vertex error after 60 steps:", errors)
     assert errors["fine"] < 0.12 and errors["search"] > 1.5 * errors["fine"], errors
@@ -441,25 +446,22 @@ def test_library_motions_rank_the_motion_a_clip_was_posed_with_first(tmp_path):
     beating the current (rest) articulation."""
     import torch
 
-    import ponymitsuba.train.fit as fit_module
     from ponymitsuba.losses import exterior_distance_transform, interior_distance_transform
-    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit import Targets, library_motions, pose_library, render_clip
 
     run_video(VideoConfig(gait="trot", frames=3, resolution=96, spp=4, seed=2), tmp_path / "clip")
-    model, cfg, _, fov, _ = _ground_truth_start(tmp_path / "clip", 64)  # a root pose that sees the animal
-    rest, faces = model.instance.rest_vertices, torch.as_tensor(model.instance.mesh.faces)
-    w2c = torch.tensor(Camera(width=64, height=64).world_to_camera, dtype=torch.float32)
-    library = model.to_raw(fit_module.pose_library(model.instance.skeleton))  # [G, L, P, 20, 3]
+    model, ctx, _ = _ground_truth_start(tmp_path / "clip", 64)  # a root pose that sees the animal
+    library = model.to_raw(pose_library(model.instance.skeleton))  # [G, L, P, 20, 3]
     gait, lead, phase0, step = 2, 1, 5, 1  # gallop, left lead
     t = torch.arange(3)
     with torch.no_grad():
         model.articulation.copy_(library[gait, lead, (phase0 + step * t) % library.shape[2]])
-        image = fit_module._render(model, model.vertices(rest), faces, w2c, fov, 64, True, seed=3, spp=16)
+        image = render_clip(ctx, model, model.vertices(ctx.rest), 64, True, seed=3, spp=16)
         model.articulation.zero_()
     masks = (image[..., 3] > 0.5).float()
-    dts = torch.stack([exterior_distance_transform(masks), interior_distance_transform(masks)], 1)  # [T, 2, R, R] as `_targets`
-    targets = fit_module._Targets(masks, dts, image[..., :3].contiguous(), 64)
-    motions = fit_module._library_motions(model, rest, faces, w2c, fov, targets, cfg, True, seed=4, count=3)
+    dts = torch.stack([exterior_distance_transform(masks), interior_distance_transform(masks)], 1)  # [T, 2, R, R] as `clip_targets`
+    targets = Targets(masks, dts, image[..., :3].contiguous(), 64)
+    motions = library_motions(ctx, model, targets, seed=4, count=3)
     assert len(motions) == 3
     first = motions[0][1]
     assert (first["gait"], first["lead"], first["phase0"], first["phase_step"]) == ("gallop", "left", 5 / 24, 1 / 24), [m[1] for m in motions]

@@ -78,11 +78,11 @@ def test_overlay_of_a_crop_only_clip_is_the_crop(tmp_path):
 
     from PIL import Image
 
-    from ponymitsuba.train.fit import _full_frame_overlay
+    from ponymitsuba.train.fit import full_frame_overlay
 
     Image.fromarray(np.zeros((40, 30, 3), np.uint8)).save(tmp_path / "crop.png")
     rendered = np.zeros((16, 16, 4), np.float32)
     rendered[4:8, 4:8] = 1.0  # a white, opaque square
     frame = SimpleNamespace(path=tmp_path / "crop.png", full_size=(640, 480), image=np.zeros((16, 16, 3), np.float32), crop_box=np.array([0.0, 0.0, 40.0]), mask_path=None)
-    picture = _full_frame_overlay(frame, rendered, 16)
+    picture = full_frame_overlay(frame, rendered, 16)
     assert picture.shape == (16, 16, 3) and picture[5, 5].min() > 200 and picture[0, 0].max() == 0

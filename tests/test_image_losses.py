@@ -188,18 +188,28 @@ def test_defaults_are_stage1s_old_term():
 
 
 def test_fit_default_is_its_old_term():
-    from ponymitsuba.train.fit import FitConfig, _erode, _image_terms, _Targets
+    from ponymitsuba.train.fit import FitConfig, Targets, image_terms
 
     generator = torch.Generator().manual_seed(4)
     image = torch.rand(3, 12, 12, 4, generator=generator)
     image[..., 3] = (image[..., 3] > 0.3).float() * image[..., 3]
-    targets = _Targets(masks=(torch.rand(3, 12, 12, generator=generator) > 0.2).float(), dts=torch.rand(3, 2, 12, 12, generator=generator),
-                       images=torch.rand(3, 12, 12, 3, generator=generator), resolution=12)
-    _, terms = _image_terms(image, targets, FitConfig(), shade=True)
-    overlap = _erode(targets.masks) * _erode((image[..., 3] > 0.5).float())  # the formula fit used before image_loss
+    targets = Targets(masks=(torch.rand(3, 12, 12, generator=generator) > 0.2).float(), dts=torch.rand(3, 2, 12, 12, generator=generator),
+                      images=torch.rand(3, 12, 12, 3, generator=generator), resolution=12)
+    per_frame, terms = image_terms(image, targets, FitConfig(), shade=True)
+
+    def erode(mask):  # 3 x 3, the border never erodes: the formula fit used before image_loss
+        return -torch.nn.functional.max_pool2d(-mask[:, None], 3, stride=1, padding=1)[:, 0]
+
+    overlap = erode(targets.masks) * erode((image[..., 3] > 0.5).float())
+    assert torch.equal(L.solid_overlap(image[..., 3], targets.masks), overlap)
     old = ((image[..., :3] - targets.images).abs().sum(-1) * overlap / 3.0).sum((1, 2)) / overlap.sum((1, 2)).clamp_min(1.0)
     assert torch.equal(terms["rgb"], old)
-    _, ssim_terms = _image_terms(image, targets, FitConfig(rgb_kind="ssim", rgb_region="full"), shade=True)
+    # the mask and distance terms as fit wrote them before they moved to `losses`
+    alpha = image[..., 3]
+    assert torch.equal(terms["mask"], ((alpha - targets.masks) ** 2).mean((1, 2)))
+    assert torch.equal(terms["dt"], (alpha * targets.dts[:, 0] + (1.0 - alpha) * targets.dts[:, 1]).mean((1, 2)))
+    assert torch.equal(per_frame, 10.0 * terms["mask"] + 100.0 * terms["dt"] + terms["rgb"])
+    _, ssim_terms = image_terms(image, targets, FitConfig(rgb_kind="ssim", rgb_region="full"), shade=True)
     assert ssim_terms["rgb"].shape == (3,)
     with pytest.raises(InputError, match="fit: unknown space 'xyz'"):
         FitConfig(rgb_space="xyz").validate()

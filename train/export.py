@@ -14,7 +14,7 @@ the 4-influence truncation, docs/export.md):
   (`model.instance`, `model.skinning` of the stage-1 run behind the stage-2
   run); "clip" / "image": stage 1's reconstruction, re-run from the run
   (`subject_from_clip` / `subject_from_image`);
-* poses.json: the fit's instance (`train.fit._prepare`) with its refined rig
+* poses.json: the fit's instance (`train.fit.prepare_fit_instance`) with its refined rig
   (the written rest joints, skinning temperature and proportions);
 * `--mesh MESH --motion F`: MESH rigged by the heuristic (as `generate
   --mesh`), unless F is a fit of that very mesh (then as poses.json above).
@@ -170,7 +170,7 @@ def user_mesh(instance, weights: torch.Tensor | None = None, joints=None, scale=
 def _fit_mesh(doc: dict, poses: Path) -> SkinnedMesh:
     """The fitted animal of a poses.json: the fit's instance with its refined joints, temperature and proportions."""
     from ponymitsuba.rig.skinning import skinning_weights
-    from ponymitsuba.train.fit import FitConfig, _prepare
+    from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
 
     mesh = doc.get("mesh")
     clip = doc.get("clip") or {}
@@ -178,7 +178,7 @@ def _fit_mesh(doc: dict, poses: Path) -> SkinnedMesh:
         raise InputError("the fit names no mesh ('mesh')", poses)
     known = {f.name for f in fields(FitConfig)}
     cfg = FitConfig(**{k: v for k, v in (doc.get("config") or {}).items() if k in known})
-    instance, _ = _prepare(mesh, cfg)
+    instance, _ = prepare_fit_instance(mesh, cfg)
     try:
         scale = np.asarray(clip.get("scale", [1.0, 1.0, 1.0]), dtype=np.float64).reshape(3)
         joints = np.asarray(clip.get("rest_joints", instance.skeleton.joints.tolist()), dtype=np.float64).reshape(instance.skeleton.num_joints, 3)

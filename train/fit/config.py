@@ -1,0 +1,148 @@
+"""`FitConfig`: how `fit` fits one clip. What each field does is said here; why a default is what
+it is (the runs that chose it) is in docs/experiments/2026-12-17-fit-package.md and the logs it
+points to."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ponymitsuba.errors import InputError
+
+
+@dataclass
+class FitConfig:
+    """How to fit one clip."""
+
+    resolution: int = 128
+    """Crop size of the fine stage (pixels)."""
+    coarse_resolution: int = 64
+    """Crop size of the heading, candidate and coarse stages."""
+    frame_fov_deg: float | None = 25.0
+    """Horizontal field of view of the original frames (the camera that filmed the clip). A crop
+    of side s of a frame W pixels wide then spans 2 atan(tan(fov / 2) s / W); the clip's crops are
+    rendered with their median span. None: the public code's convention, every crop seen with
+    the SPEC's 25 degrees whatever its size (wrong perspective for small crops)."""
+    fit_faces: int | None = 5000
+    """Decimate a larger instance mesh to about this many faces for fitting (the input mesh is
+    still the one posed and written); None fits the cleaned mesh as it is."""
+    hypotheses: int = 8
+    """Initial yaws tried, evenly spaced over 360 degrees."""
+    hypothesis_steps: int = 20
+    """Root-only steps per heading."""
+    candidates: int = 2
+    """Best headings kept; each is tried with its depth-flipped twin (0: keep the best heading only)."""
+    candidate_steps: int = 40
+    """Articulated steps per candidate."""
+    coarse_steps: int = 80
+    """Adam steps of the coarse stage."""
+    coarse_candidates: int = 3
+    """Candidates (the best after their brief fits) that each go through the coarse stage and its
+    searches; the finalists. Which basin a fit ends in is decided by its start, so several starts
+    go this far (see `finish_finalists` for which one is written)."""
+    library_motions: int = 2
+    """Gait library motions tried per start (heading and twin), the best-matching first: each is
+    its own candidate (`searches.library_motions`)."""
+    pose_library: bool = True
+    """Start each candidate from the gait library's motion (walk, trot or gallop, either lead, a
+    phase and a phase rate) that matches the clip best, when it beats the rest pose."""
+    leg_swaps: bool = True
+    """Halfway through and at the end of the coarse stage, try exchanging the left and right
+    legs (front pair, back pair) per frame and keep what lowers the loss (see `mirrored_legs`)."""
+    propagate_reach: int = 3
+    """Halfway through and at the end of the coarse stage, try in every frame each part's angles
+    (the tail, each leg: all its bones and axes) from the frames up to this many away, and keep
+    the clip-level choice where it lowers the loss (`searches.propagate_parts`): a part that went
+    astray in a few frames while its neighbours found it gets their pose back. 0: off."""
+    bone_search: bool = True
+    """Halfway through and at the end of the coarse stage, search the tail's and each leg's
+    angles on a grid in every frame (`BONE_SEARCH_GROUPS`) and keep the clip-level choice
+    (`search_smoothness`) where it lowers the loss: parts that cast no silhouette edge near
+    their target get no gradient from the masks."""
+    search_smoothness: float = 0.1
+    """Weight of the squared change between frames of the searched angles (radians) when the grid
+    search chooses them, over the whole clip by dynamic programming (`smooth_choice`); 0: each
+    frame on its own. A part the frame's image cannot place (a leg behind another) then follows
+    its neighbours."""
+    tail_root_search: bool = True
+    """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
+    the rig, see `searches.TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower
+    the loss."""
+    fine_steps: int = 120
+    """Adam steps of the fine stage."""
+    polish_steps: int = 0
+    """After the fine stage, search the bone groups once more at the fine size (when `bone_search`
+    is on) and polish the fit with this many steps at `fine_lr` (0: neither)."""
+    finish_finalists: bool = True
+    """Run the fine stage (and polish) on every finalist and write the one with the lowest loss
+    after it; off: only the finalist with the lowest loss at the end of the coarse stage gets
+    it (the fine stage then runs once instead of `coarse_candidates` times)."""
+    lr: float = 0.03
+    """Adam learning rate (radians / mesh units / raw values) of the search and the coarse stage."""
+    fine_lr: float = 0.01
+    """Adam learning rate of the fine stage and the polish (their articulation's too, times
+    `articulation_lr_scale`)."""
+    articulation_lr_scale: float = 10.0
+    """Learning-rate factor of the bone rotations' raw values: the constraint map scales them by
+    0.1 before its tanh (it was made for network outputs), so at the base rate a leg could swing
+    by under 0.2 degrees a step."""
+    mask_weight: float = 10.0
+    """Mask L2 (SPEC section 5)."""
+    dt_weight: float = 100.0
+    """Inverse distance transform, both sides (predicted outside, missed inside: `losses.mask_two_sided_dt`)."""
+    rgb_weight: float = 1.0
+    """Weight of the RGB loss, by default L1 on the intersection of the eroded masks (0: mask-only fit, no light
+    or albedo)."""
+    rgb_kind: str = "l1"
+    """Distance of the RGB loss (`losses.image_loss`): "l1", "l2", "charbonnier", "ssim", "ms_ssim" or "gradient"."""
+    rgb_space: str = "linear"
+    """Colour space of the RGB loss: "linear" or "srgb"."""
+    rgb_region: str = "mask"
+    """Pixels of the RGB loss: "mask" (where both the target and the render (coverage > 0.5), each eroded by a
+    pixel, are solid: `losses.solid_overlap`; mean over those pixels) or "full" (the whole crop, render and target
+    over black)."""
+    smooth_weight: float = 1.0
+    """Temporal smoothness of the root pose and of the articulation velocities."""
+    max_angle_deg: float = 90.0
+    """Range of every bone angle in the constraint map (`constrain_articulation`; the legs' side
+    and twist angles get 0.3 of it). The public code's 60 degrees suit network outputs; a
+    galloping horse's legs and tail swing further."""
+    articulation_weight: float = 0.1
+    """mean(xi^2) regulariser of the bone rotations."""
+    rig_weight: float = 1.0
+    """Regulariser of the joint offsets (mean squared offset from the heuristic joints)."""
+    refine_rig: bool = True
+    """Optimise joint offsets and skinning temperature."""
+    proportions: bool | None = None
+    """Optimise a scale per body axis of the instance; None: only for the built-in animal."""
+    frames: int | None = None
+    """Fit the first N frames of the clip (None: all)."""
+    seed: int = 0
+    """Seed of the renderer's samples (every render's seed is derived from it: `schedule.SeedStream`)."""
+    restarts: int = 1
+    """Independent runs of the whole schedule (run r with seed `seed + r`); the one with the lowest
+    image loss, every run scored by the same render at the fine size, is written."""
+    video_fps: float = 10.0
+    """Frame rate of overlays.mp4."""
+
+    def validate(self) -> None:
+        for name in ("resolution", "coarse_resolution", "hypotheses", "restarts"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates", "propagate_reach"):
+            if int(getattr(self, name)) < 0:
+                raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
+        for name in ("lr", "fine_lr"):
+            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
+                raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
+        if int(self.library_motions) < 1:
+            raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
+        if not 0.0 < self.max_angle_deg < 180.0:
+            raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
+        self.image_loss_settings()
+
+    def image_loss_settings(self):
+        """The RGB loss's `losses.ImageLossSettings` (raises `InputError` naming an unknown kind, space or region)."""
+        from ponymitsuba.losses import ImageLossSettings
+
+        return ImageLossSettings(kind=self.rgb_kind, space=self.rgb_space, region=self.rgb_region, normalise="region").validate("fit")

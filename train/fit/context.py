@@ -1,0 +1,75 @@
+"""What every part of one clip's fit shares: the targets at a size (`Targets`) and the context
+(`FitContext`: the config, the instance, its rest mesh, the crop camera and both sizes' targets)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ponymitsuba.train.fit.config import FitConfig
+
+
+@dataclass
+class Targets:
+    """The clip's target frames at one crop size."""
+
+    masks: torch.Tensor  # [T, R, R]
+    dts: torch.Tensor  # [T, 2, R, R]: outside distance, inside distance (/ R)
+    images: torch.Tensor  # [T, R, R, 3] linear RGB
+    resolution: int
+
+    def repeat(self, copies: int) -> Targets:
+        """The frames `copies` times over ([copies T, ...]), to score that many candidate poses of the clip at once."""
+        return Targets(*(x.repeat((copies,) + (1,) * (x.ndim - 1)) for x in (self.masks, self.dts, self.images)), self.resolution)
+
+
+def clip_targets(frames, resolution: int) -> Targets:
+    """The targets of a clip's frames (`ClipSequence.frame`: mask, both distance transforms, image) at `resolution`."""
+    def resize(x: torch.Tensor) -> torch.Tensor:  # [T, C, R0, R0] -> [T, C, R, R]
+        return x if x.shape[-1] == resolution else torch.nn.functional.interpolate(x, size=(resolution, resolution), mode="area")
+
+    masks = resize(torch.tensor(np.stack([f.mask for f in frames]))[:, None])[:, 0]
+    dts = resize(torch.tensor(np.stack([np.stack([f.dt, f.dt_inside]) for f in frames])))
+    images = resize(torch.tensor(np.stack([f.image for f in frames])).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+    return Targets(masks.float(), dts.float(), images.contiguous().float(), resolution)
+
+
+def _default_world_to_camera() -> np.ndarray:
+    from ponymitsuba.scenes.camera import Camera
+
+    return Camera().world_to_camera  # the same at every image size
+
+
+@dataclass
+class FitContext:
+    """What every step, search and stage of one clip's fit shares.
+
+    `fine` and `coarse` are the targets at the fine and the coarse size (None where a caller
+    scores its own targets); `rest`, `faces` and `w2c` follow from the instance and the camera."""
+
+    cfg: FitConfig
+    instance: object  # `ponymitsuba.instance.Instance`, skinned as the public code
+    fov: float  # horizontal field of view of the crops (degrees), `crop_fov`
+    proportions: bool = False  # a scale per body axis is fitted
+    fine: Targets | None = None
+    coarse: Targets | None = None
+    world_to_camera: np.ndarray = field(default_factory=_default_world_to_camera)  # [4, 4]
+    rest: torch.Tensor = field(init=False)  # [V, 3]
+    faces: torch.Tensor = field(init=False)  # [F, 3]
+    w2c: torch.Tensor = field(init=False)  # [4, 4] float32
+
+    def __post_init__(self) -> None:
+        self.rest = self.instance.rest_vertices
+        self.faces = torch.as_tensor(self.instance.mesh.faces)
+        self.w2c = torch.tensor(self.world_to_camera, dtype=torch.float32)
+
+    @property
+    def shade(self) -> bool:
+        """Whether the fit's articulated stages and searches render colour (an RGB loss is on)."""
+        return self.cfg.rgb_weight > 0
+
+    @property
+    def frames(self) -> int:
+        return int(self.fine.masks.shape[0])

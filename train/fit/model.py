@@ -1,0 +1,89 @@
+"""`ClipModel`: every parameter of one clip's fit, and its starting values."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ponymitsuba.train.fit.context import Targets
+
+
+class ClipModel(torch.nn.Module):
+    """Every parameter of one clip's fit: per frame the root pose and the bone rotations (raw,
+    through the constraint map); per clip the rig refinement, the proportions, light and albedo."""
+
+    def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0):
+        from ponymitsuba.rig.refine import RigRefinement
+
+        super().__init__()
+        self.instance = instance
+        self.max_angle_deg = float(max_angle_deg)
+        self.root_rotation = torch.nn.Parameter(torch.zeros(frames, 3))  # axis-angle
+        self.root_translation = torch.nn.Parameter(torch.zeros(frames, 3))
+        self.articulation = torch.nn.Parameter(torch.zeros(frames, instance.skeleton.num_bones, 3))  # raw, constraint map
+        self.rig = RigRefinement(instance.skeleton, mode="public", learn_temperature=refine)
+        self.rig.joint_offsets.requires_grad_(refine)
+        self.log_scale = torch.nn.Parameter(torch.zeros(3), requires_grad=proportions)
+        self.light_direction = torch.nn.Parameter(torch.tensor([0.3, 0.8, 0.5]))  # towards the light, world
+        self.light_raw = torch.nn.Parameter(torch.tensor([0.0, 0.0]))  # ambient, diffuse before their range maps
+        self.albedo_raw = torch.nn.Parameter(torch.zeros(3))
+
+    def to_angles(self, raw: torch.Tensor) -> torch.Tensor:
+        """Raw articulation [..., 20, 3] -> Euler angles through the constraint map (this fit's range)."""
+        from ponymitsuba.rig.rotations import constrain_articulation
+
+        return constrain_articulation(raw, max_angle_deg=self.max_angle_deg)
+
+    def to_raw(self, angles: torch.Tensor) -> torch.Tensor:
+        """Inverse of `to_angles` (angles clipped just inside the range)."""
+        from ponymitsuba.rig.rotations import unconstrain_articulation
+
+        return unconstrain_articulation(angles, max_angle_deg=self.max_angle_deg)
+
+    def rotations(self) -> torch.Tensor:
+        return self.to_angles(self.articulation)
+
+    def lights(self):
+        from ponymitsuba.render import Lights
+
+        ambient = torch.sigmoid(self.light_raw[0])  # [0, 1], SPEC section 5
+        diffuse = 0.5 + 0.5 * torch.sigmoid(self.light_raw[1])  # [0.5, 1]
+        return Lights(direction=self.light_direction, ambient=ambient, diffuse=diffuse)
+
+    def albedo(self) -> torch.Tensor:
+        return torch.sigmoid(self.albedo_raw)
+
+    def vertices(self, rest: torch.Tensor, weights: torch.Tensor | None = None, rotations: torch.Tensor | None = None) -> torch.Tensor:
+        """Posed vertices [T, V, 3] of `rest` [V, 3] (weights [V, B] default: the rig's, of `rest`)."""
+        from ponymitsuba.rig.skinning import pose
+
+        scale = self.log_scale.exp()
+        if weights is None:
+            weights = self.rig.weights(rest)
+        rotations = self.rotations() if rotations is None else rotations
+        return pose(rest * scale, self.instance.skeleton, rotations, self.root_rotation, self.root_translation,
+                    weights=weights, joints=self.rig.joints() * scale, root_format="axis_angle")
+
+
+def depth_flipped_root(root_rotation: torch.Tensor, world_to_camera: np.ndarray) -> torch.Tensor:
+    """Axis-angle root rotations [T, 3] mirrored through the camera's image plane (the package docstring's twin).
+
+    In camera space the pose R becomes F R M, with F = diag(1, 1, -1) (depth) and M = diag(-1, 1, 1)
+    (the animal's left-right axis x): two reflections, so a rotation again.
+    """
+    from scipy.spatial.transform import Rotation
+
+    camera = world_to_camera[:3, :3]
+    flip = camera.T @ np.diag([1.0, 1.0, -1.0]) @ camera
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    matrices = Rotation.from_rotvec(root_rotation.detach().double().numpy()).as_matrix()
+    flipped = np.einsum("ij,tjk,kl->til", flip, matrices, mirror)
+    return torch.tensor(Rotation.from_matrix(flipped).as_rotvec(), dtype=root_rotation.dtype)
+
+
+def initial_albedo(targets: Targets) -> torch.Tensor:
+    """Raw albedo whose sigmoid is the mean target colour inside the mask, brightened for the shading."""
+    inside = targets.masks > 0.5
+    colour = targets.images[inside].mean(0) / 0.8 if inside.any() else torch.full((3,), 0.5)
+    colour = colour.clamp(0.02, 0.98)
+    return torch.log(colour / (1.0 - colour))

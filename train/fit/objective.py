@@ -1,0 +1,79 @@
+"""The fit's objective: renders of the clip model and their losses (SPEC section 5, through
+`ponymitsuba.losses`): mask L2, the two-sided distance transform, the RGB term on the solid
+overlap, temporal smoothness of the root pose and the articulation, and the regularisers."""
+
+from __future__ import annotations
+
+import torch
+
+from ponymitsuba import losses
+from ponymitsuba.train.fit.config import FitConfig
+from ponymitsuba.train.fit.context import FitContext, Targets
+from ponymitsuba.train.fit.model import ClipModel
+
+
+def render_clip(ctx: FitContext, model: ClipModel, vertices: torch.Tensor, resolution: int, shade: bool, seed: int, spp: int = 4) -> torch.Tensor:
+    """Renders [N, R, R, 4] (colour premultiplied, alpha) of posed vertices [N, V, 3] in the crop camera,
+    with the model's light and albedo ("shading") or the mask alone."""
+    from ponymitsuba.render import RenderSettings, render
+
+    settings = RenderSettings(mode="shading" if shade else "mask", width=resolution, height=resolution, fov_deg=ctx.fov, seed=seed, spp=spp)
+    return render(vertices, ctx.faces, ctx.w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(), settings=settings)
+
+
+def image_terms(image: torch.Tensor, targets: Targets, cfg: FitConfig, shade: bool) -> tuple[torch.Tensor, dict]:
+    """Per-frame image loss [T] of renders [T, R, R, 4] (mask, two-sided DT, RGB), and its terms."""
+    predicted = image[..., 3]  # [T, R, R]
+    terms = {
+        "mask": losses.mask_l2(predicted, targets.masks),
+        "dt": losses.mask_two_sided_dt(predicted, targets.dts[:, 0], targets.dts[:, 1]),
+    }
+    per_frame = cfg.mask_weight * terms["mask"] + cfg.dt_weight * terms["dt"]
+    if shade:
+        overlap = losses.solid_overlap(predicted, targets.masks)  # colour only where both are solid
+        terms["rgb"] = losses.image_loss(image[..., :3].permute(0, 3, 1, 2), targets.images.permute(0, 3, 1, 2), predicted,
+                                         targets.masks, cfg.image_loss_settings(), weight=overlap)
+        per_frame = per_frame + cfg.rgb_weight * terms["rgb"]
+    return per_frame, terms
+
+
+def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: bool, shade: bool, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The loss of the whole clip (image terms, smoothness, regularisers of the stages that move
+    the articulation) by one render with `seed`, and that render [T, R, R, 4] (detached)."""
+    cfg = ctx.cfg
+    vertices = model.vertices(ctx.rest)
+    frames = vertices.shape[0]
+    image = render_clip(ctx, model, vertices, targets.resolution, shade, seed)
+    per_frame, terms = image_terms(image, targets, cfg, shade)
+    loss = per_frame.mean()
+    if frames > 1:
+        loss = loss + cfg.smooth_weight * ((model.root_rotation[1:] - model.root_rotation[:-1]) ** 2).mean()
+        loss = loss + cfg.smooth_weight * ((model.root_translation[1:] - model.root_translation[:-1]) ** 2).mean()
+    if articulate:
+        rotations = model.rotations()
+        if frames > 2:
+            loss = loss + cfg.smooth_weight * losses.articulation_smoothness(rotations[None])
+        loss = loss + cfg.articulation_weight * losses.articulation_regulariser(rotations) + cfg.rig_weight * model.rig.regulariser()
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"the fitting loss became NaN or Inf ({ {k: v.tolist() for k, v in terms.items()} })")
+    return loss, image.detach()
+
+
+@torch.no_grad()
+def score(ctx: FitContext, model: ClipModel, seed: int) -> float:
+    """The loss of `model` at the fine size, by one render with `seed` (models compared by the
+    same seed see the same samples)."""
+    return float(clip_loss(ctx, model, ctx.fine, True, ctx.shade, seed)[0])
+
+
+def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, candidates: torch.Tensor, chunk: int = 8, spp: int = 4) -> torch.Tensor:
+    """Image loss [C, T] of every frame of the clip posed with each raw articulation of `candidates` [C, T, 20, 3]."""
+    frames = candidates.shape[1]
+    weights = model.rig.weights(ctx.rest)
+    costs = []
+    for start in range(0, len(candidates), chunk):
+        raw = candidates[start : start + chunk]
+        vertices = torch.cat([model.vertices(ctx.rest, weights=weights, rotations=model.to_angles(r)) for r in raw])
+        image = render_clip(ctx, model, vertices, targets.resolution, ctx.shade, seed, spp=spp)
+        costs.append(image_terms(image, targets.repeat(len(raw)), ctx.cfg, ctx.shade)[0].reshape(len(raw), frames))
+    return torch.cat(costs)

@@ -1,0 +1,295 @@
+"""The fit's schedule (the package docstring): headings, candidates, the finalists' coarse stage
+and searches, the fine stage and the polish, restarts; and `fit_clip`, which runs it on a clip
+and writes the outputs."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from enum import IntEnum
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ponymitsuba.errors import InputError
+from ponymitsuba.seeds import numbered_seed
+from ponymitsuba.train.fit import searches
+from ponymitsuba.train.fit.config import FitConfig
+from ponymitsuba.train.fit.context import FitContext, Targets, clip_targets
+from ponymitsuba.train.fit.model import ClipModel, depth_flipped_root, initial_albedo
+from ponymitsuba.train.fit.objective import clip_loss, score
+
+
+class SeedStream(IntEnum):
+    """The renderer's seed streams of one run of the fit (`numbered_seed(cfg.seed, stream)`).
+
+    The Adam steps of a run take streams 1, 2, 3, ... in turn (`Optimiser`), so they pass
+    through these numbers too; and the propagation and the restarts' scoring share stream 23.
+    Both are kept: a fit on a fixed seed gives the same numbers as before (changing a stream
+    changes every later step's samples)."""
+
+    FINAL_RENDER = 0  # the written render (overlays, mask IoU)
+    LIBRARY_MOTIONS = 5
+    LEG_SWAPS = 7
+    BONE_SEARCH = 11
+    TAIL_ROOT = 13
+    FINALIST_SCORE = 17
+    POLISH_BONE_SEARCH = 19
+    PROPAGATE = 23
+    RESTART_SCORE = 23  # an alias of PROPAGATE (see the class docstring)
+
+
+def run_seed(cfg: FitConfig, stream: int) -> int:
+    """The renderer seed of `stream` (a `SeedStream` or a step number) in the run seeded `cfg.seed`."""
+    return numbered_seed(cfg.seed, stream)
+
+
+class PhaseClock:
+    """Adds the seconds since the previous lap to `into[phase]` (the fit log's time per phase)."""
+
+    def __init__(self, into: dict):
+        self.into, self.last = into, time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.into[phase] = round(self.into.get(phase, 0.0) + now - self.last, 2)
+        self.last = now
+
+
+class Optimiser:
+    """Adam steps of the stages of one run; counts steps so that every render gets its own seed."""
+
+    def __init__(self, ctx: FitContext, bar):
+        self.ctx, self.bar = ctx, bar
+        self.calls = 0
+
+    def run(self, model: ClipModel, params: list[dict], steps: int, targets: Targets, articulate: bool, shade: bool) -> float:
+        """`steps` Adam steps (a new Adam) on `params`; returns the mean loss of the last five."""
+        optimiser = torch.optim.Adam(params, lr=self.ctx.cfg.lr)
+        losses = []
+        for _ in range(steps):
+            optimiser.zero_grad()
+            self.calls += 1
+            loss, _ = clip_loss(self.ctx, model, targets, articulate, shade, run_seed(self.ctx.cfg, self.calls))
+            loss.backward()
+            optimiser.step()
+            losses.append(float(loss.detach()))
+            self.bar.update(1)
+        # The last few steps' mean: one step's loss is noisy (sampled silhouettes).
+        return float(np.mean(losses[-5:])) if losses else math.inf
+
+
+def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig, lr: float | None = None) -> list[dict]:
+    """Adam parameter groups of a stage, at learning rate `lr` (default `cfg.lr`)."""
+    lr = cfg.lr if lr is None else float(lr)
+    groups = [{"params": [model.root_rotation, model.root_translation]}]
+    if articulate:
+        groups.append({"params": [model.articulation], "lr": lr * cfg.articulation_lr_scale})
+        groups.append({"params": [p for p in (model.log_scale, *model.rig.parameters()) if p.requires_grad]})
+    if shade:
+        groups.append({"params": [model.light_direction, model.light_raw, model.albedo_raw]})
+    return [{"lr": lr, **g} for g in groups if g["params"]]
+
+
+def search_widths(cfg: FitConfig) -> tuple[int, int, int]:
+    """(headings kept, candidates per heading (at most), finalists) of the schedule."""
+    keep = max(1, min(cfg.candidates, cfg.hypotheses)) if cfg.candidates > 0 else 1
+    per_heading = (2 if cfg.candidates > 0 else 1) * (cfg.library_motions if cfg.pose_library else 1)
+    return keep, per_heading, min(max(1, cfg.coarse_candidates), keep * per_heading)
+
+
+def run_length(cfg: FitConfig) -> int:
+    """Adam steps of one run of the schedule (the progress bar's unit)."""
+    keep, per_heading, finalist_count = search_widths(cfg)
+    return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + (finalist_count if cfg.finish_finalists else 1) * (cfg.fine_steps + cfg.polish_steps)
+
+
+class _Run:
+    """One run of the schedule: its context, steps, log and clock."""
+
+    def __init__(self, ctx: FitContext, bar):
+        self.ctx, self.cfg = ctx, ctx.cfg
+        self.steps = Optimiser(ctx, bar)
+        self.log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "seconds": {}}
+        self.clock = PhaseClock(self.log["seconds"])
+
+    def new_model(self, root_rotation: torch.Tensor, root_translation: torch.Tensor) -> ClipModel:
+        model = ClipModel(self.ctx.instance, self.ctx.frames, self.cfg.refine_rig, self.ctx.proportions, self.cfg.max_angle_deg)
+        with torch.no_grad():
+            model.root_rotation.copy_(root_rotation)
+            model.root_translation.copy_(root_translation)
+            model.albedo_raw.copy_(initial_albedo(self.ctx.fine))
+        return model
+
+    def search(self, phase: str, move, model: ClipModel, targets: Targets, stream: SeedStream):
+        """One discrete move (a `searches` function) with its seed; its time goes to `phase`."""
+        from ponymitsuba.render import release_scenes
+
+        result = move(self.ctx, model, targets, run_seed(self.cfg, stream))
+        release_scenes(self.ctx.frames)  # the search's large batch scenes would slow every later step
+        self.clock.lap(phase)
+        return result
+
+    def headings(self) -> list[tuple[float, int, ClipModel]]:
+        """Every initial yaw, fitted briefly (root pose, masks, coarse size); best first."""
+        cfg, frames, headings = self.cfg, self.ctx.frames, []
+        for h in range(cfg.hypotheses):
+            yaw = torch.zeros(frames, 3)
+            yaw[:, 1] = 2.0 * math.pi * h / cfg.hypotheses
+            model = self.new_model(yaw, torch.zeros(frames, 3))
+            loss = self.steps.run(model, stage_params(model, False, False, cfg), cfg.hypothesis_steps, self.ctx.coarse, False, False)
+            headings.append((loss, h, model))
+            self.log["headings"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "loss": loss})
+        self.clock.lap("headings")
+        headings.sort(key=lambda item: item[0])
+        return headings
+
+    def finalists(self, headings) -> list[ClipModel]:
+        """The best headings and their depth-flipped twins, each from its best library motions,
+        fitted briefly with articulation and shading; the lowest-loss ones."""
+        cfg, ctx, shade = self.cfg, self.ctx, self.ctx.shade
+        keep, _, finalist_count = search_widths(cfg)
+        if cfg.candidates <= 0:
+            return [headings[0][2]]
+        tried = []
+        for _, h, heading in headings[:keep]:
+            for flipped in (False, True):
+                root = depth_flipped_root(heading.root_rotation, ctx.world_to_camera) if flipped else heading.root_rotation.detach()
+                motions = [(None, {"adopted": False})]
+                if cfg.pose_library:
+                    start = self.new_model(root, heading.root_translation.detach())  # rest articulation: what a motion must beat
+                    best = partial(searches.library_motions, count=cfg.library_motions)
+                    motions = self.search("pose_library", best, start, ctx.coarse, SeedStream.LIBRARY_MOTIONS) or motions
+                for motion, info in motions:
+                    candidate = self.new_model(root, heading.root_translation.detach())
+                    if motion is not None:
+                        with torch.no_grad():
+                            candidate.articulation.copy_(motion)
+                    self.log["library_poses"].append(info)
+                    loss = self.steps.run(candidate, stage_params(candidate, True, shade, cfg), cfg.candidate_steps, ctx.coarse, True, shade)
+                    self.clock.lap("candidates")
+                    self.log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "motion": len(self.log["library_poses"]) - 1, "loss": loss})
+                    tried.append((loss, len(tried), candidate))
+        return [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
+
+    def coarse(self, candidate: ClipModel, moves: dict) -> None:
+        """The coarse stage in two halves, each followed by the discrete moves that are on."""
+        cfg, ctx = self.cfg, self.ctx
+        params = stage_params(candidate, True, ctx.shade, cfg)
+        half = cfg.coarse_steps // 2
+        for stage_steps in (half, cfg.coarse_steps - half):
+            self.steps.run(candidate, params, stage_steps, ctx.coarse, True, ctx.shade)
+            self.clock.lap("coarse")
+            if cfg.tail_root_search and not moves["tail_root"]:
+                moves["tail_root"].append(self.search("tail_root_search", searches.search_tail_root, candidate, ctx.fine, SeedStream.TAIL_ROOT))
+            if cfg.bone_search:
+                moves["bone_search"].append(self.search("bone_search", searches.search_bones, candidate, ctx.fine, SeedStream.BONE_SEARCH))
+            if cfg.leg_swaps:
+                moves["leg_swaps"].append(self.search("leg_swaps", searches.swap_legs_where_better, candidate, ctx.fine, SeedStream.LEG_SWAPS))
+            if cfg.propagate_reach > 0:
+                moves["propagated"].append(self.search("propagate", searches.propagate_parts, candidate, ctx.fine, SeedStream.PROPAGATE))
+
+    def finish(self, candidate: ClipModel, moves: dict) -> None:
+        """The fine stage at full resolution, then the optional polish."""
+        cfg, ctx = self.cfg, self.ctx
+        params = stage_params(candidate, True, ctx.shade, cfg, lr=cfg.fine_lr)
+        self.steps.run(candidate, params, cfg.fine_steps, ctx.fine, True, ctx.shade)
+        self.clock.lap("fine")
+        if cfg.polish_steps > 0:
+            if cfg.bone_search:
+                moves["bone_search"].append(self.search("bone_search", searches.search_bones, candidate, ctx.fine, SeedStream.POLISH_BONE_SEARCH))
+            self.steps.run(candidate, params, cfg.polish_steps, ctx.fine, True, ctx.shade)  # the fine stage's groups (each run starts a new Adam)
+            self.clock.lap("polish")
+
+
+def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
+    """One run of the schedule (the package docstring) with `ctx.cfg.seed`; returns the fitted model and its log."""
+    cfg = ctx.cfg
+    torch.manual_seed(cfg.seed)
+    run = _Run(ctx, bar)
+    finished = []
+    for rank, candidate in enumerate(run.finalists(run.headings())):
+        moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": []}
+        run.coarse(candidate, moves)
+        if cfg.finish_finalists:
+            run.finish(candidate, moves)
+        loss = score(ctx, candidate, run_seed(cfg, SeedStream.FINALIST_SCORE))  # every finalist by the same render
+        finished.append((loss, rank, candidate, moves))
+        run.log["finalists"].append({"candidate_rank": rank, "loss": loss})
+    _, chosen, model, moves = min(finished, key=lambda item: item[:2])
+    if not cfg.finish_finalists:
+        run.finish(model, moves)
+    run.log.update(moves)  # the searches' choices of the finalist that was written
+    run.log["finalist"] = chosen
+    return model, run.log
+
+
+def crop_fov(frame_fov_deg: float | None, frames) -> float:
+    """The horizontal field of view of the clip's crops (degrees), see `FitConfig.frame_fov_deg`."""
+    from ponymitsuba.scenes.camera import DEFAULT_FOV_DEG
+
+    if frame_fov_deg is None:
+        return DEFAULT_FOV_DEG
+    if not 0.0 < frame_fov_deg < 180.0:
+        raise InputError(f"fit: frame_fov_deg must be in (0, 180), got {frame_fov_deg}")
+    ratio = float(np.median([f.crop_box[2] / f.full_size[0] for f in frames]))
+    return math.degrees(2.0 * math.atan(math.tan(math.radians(frame_fov_deg) / 2.0) * ratio))
+
+
+def prepare_fit_instance(mesh: str, cfg: FitConfig):
+    """The instance the fit poses for `mesh` (a path or 'builtin[:SEED]'; cleaned, decimated to
+    about `cfg.fit_faces` when larger, rigged and skinned as the public code), and whether its
+    proportions are fitted (`cfg.proportions`; None: for the built-in animal)."""
+    from ponymitsuba.instance import builtin_seed, prepare_instance
+    from ponymitsuba.mesh.clean import CleanOptions
+
+    builtin = builtin_seed(mesh) is not None
+    options = None
+    if not builtin and cfg.fit_faces:
+        from ponymitsuba.instance import _load_source
+
+        if _load_source(mesh).num_faces > cfg.fit_faces:
+            options = CleanOptions(target_faces=int(cfg.fit_faces))
+    instance = prepare_instance(mesh, options, skinning="public")
+    proportions = builtin if cfg.proportions is None else bool(cfg.proportions)
+    return instance, proportions
+
+
+def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None = None, show_progress: bool = True) -> dict:
+    """Fit the clip in `data` with the instance `mesh` (a path or 'builtin[:SEED]'); returns the metrics."""
+    from ponymitsuba.data.clips import ClipDataConfig, load_sequence
+    from ponymitsuba.dataset.jobs import progress_bar
+    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit.outputs import write_outputs
+
+    cfg = cfg or FitConfig()
+    cfg.validate()
+    torch.manual_seed(cfg.seed)  # (each run of the schedule seeds again with its own)
+    out = Path(out)
+    sequence = load_sequence(data, ClipDataConfig(resolution=cfg.resolution))
+    indices = list(range(len(sequence)))[: cfg.frames]
+    if not indices:
+        raise InputError("no frames to fit", data)
+    frames = [sequence.frame(i) for i in indices]
+    instance, proportions = prepare_fit_instance(mesh, cfg)
+    fov = crop_fov(cfg.frame_fov_deg, frames)
+    world_to_camera = Camera(width=cfg.resolution, height=cfg.resolution).world_to_camera  # the same at every size
+    ctx = FitContext(cfg, instance, fov, proportions, clip_targets(frames, cfg.resolution), clip_targets(frames, cfg.coarse_resolution), world_to_camera)
+    started = time.perf_counter()
+    runs, log_restarts = [], []
+    with progress_bar(run_length(cfg) * cfg.restarts, "fit", disable=not show_progress, unit="step") as bar:
+        for restart in range(cfg.restarts):
+            run_started = time.perf_counter()
+            candidate, run_log = fit_once(replace(ctx, cfg=replace(cfg, seed=cfg.seed + restart)), bar)
+            loss = score(ctx, candidate, run_seed(cfg, SeedStream.RESTART_SCORE))  # every run by the same render
+            runs.append((loss, restart, candidate, run_log))
+            log_restarts.append({"seed": cfg.seed + restart, "loss": loss, "seconds": round(time.perf_counter() - run_started, 2)})
+    _, chosen, model, log = min(runs, key=lambda item: item[:2])
+    log["restarts"], log["restart"] = log_restarts, chosen
+    with torch.no_grad():
+        _, image = clip_loss(ctx, model, ctx.fine, True, ctx.shade, run_seed(cfg, SeedStream.FINAL_RENDER))
+    seconds = time.perf_counter() - started
+    return write_outputs(out, data, ctx, sequence, indices, frames, model, image, seconds, log)

@@ -1,0 +1,283 @@
+"""The fit's discrete moves: the gait library's motions as starts, the left/right leg exchange,
+the grid search of bone groups, the tail pivot's search and the propagation of parts between
+frames. Each scores its candidate poses of the whole clip by the image loss (`frame_costs`) and
+keeps what lowers it, where gradient descent could not get: a leg pair exchanged, or a part
+that casts no silhouette edge near its target, gets no gradient towards the right pose."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ponymitsuba.rig.skeleton import (
+    BACK_LEFT,
+    BACK_RIGHT,
+    BACK_ROOT,
+    FRONT_LEFT,
+    FRONT_RIGHT,
+    LEG_NAMES,
+    LOINS,
+    TAIL_BASE,
+    TAIL_TIP,
+    foot_bone,
+    leg_bones,
+    mid_bone,
+    top_bone,
+)
+from ponymitsuba.train.fit.context import FitContext, Targets
+from ponymitsuba.train.fit.model import ClipModel
+from ponymitsuba.train.fit.objective import frame_costs
+
+# --------------------------------------------------------------------------- leg exchange
+
+LEG_PAIRS = {"front": (FRONT_LEFT, FRONT_RIGHT), "back": (BACK_LEFT, BACK_RIGHT)}
+"""The left and right leg (indices into `LEG_NAMES`) of each pair that `mirrored_legs` exchanges."""
+LEG_SWAPS: tuple[tuple[str, ...], ...] = ((), ("front",), ("back",), ("front", "back"))
+"""The exchanges `swap_legs_where_better` tries per frame (the first: none)."""
+
+
+def mirrored_legs(raw: torch.Tensor, pairs: tuple[str, ...]) -> torch.Tensor:
+    """Raw articulation [..., 20, 3] with the left and right legs of `pairs` exchanged and mirrored.
+
+    Mirroring a bone through the animal's left-right plane (x -> -x) maps its local rotation R
+    to D R D, D = diag(-1, 1, 1), for the public code's bone frames (right = world x made
+    orthogonal, forward along the bone): flexion (x) is kept, side (y) and twist (z) change sign.
+    The constraint map is odd, so the raw values mirror the same way.
+    """
+    out = raw.clone()
+    sign = torch.tensor([1.0, -1.0, -1.0], dtype=raw.dtype)
+    for name in pairs:
+        a, b = (foot_bone(leg) for leg in LEG_PAIRS[name])
+        out[..., a : a + 3, :] = raw[..., b : b + 3, :] * sign
+        out[..., b : b + 3, :] = raw[..., a : a + 3, :] * sign
+    return out
+
+
+@torch.no_grad()
+def swap_legs_where_better(ctx: FitContext, model: ClipModel, targets: Targets, seed: int) -> list[int]:
+    """Per frame, try the four left/right exchanges of the front and back legs; keep the best.
+
+    A leg pair exchanged this way casts nearly the same silhouette, so gradient descent never
+    crosses from one to the other; the RGB term and perspective tell them apart. Returns the
+    chosen exchange per frame (an index into `LEG_SWAPS`)."""
+    raw = model.articulation.detach()
+    variants = torch.stack([mirrored_legs(raw, swap) for swap in LEG_SWAPS])  # [S, T, 20, 3]
+    frames = raw.shape[0]
+    choice = frame_costs(ctx, model, targets, seed, variants, chunk=len(LEG_SWAPS)).argmin(0)  # [T]
+    model.articulation.copy_(variants[choice, torch.arange(frames)])
+    return choice.tolist()
+
+
+# --------------------------------------------------------------------------- grid search of bone groups
+
+# Grid searches over the angles (degrees) of bone groups that gradient descent
+# cannot move into place: a part of the silhouette hidden inside the rest of the animal (a
+# tail hanging in front of the hind legs) or a limb far from the part of the mask it should
+# cover casts no silhouette edge near its target, so the mask losses give it no gradient.
+# Each group is searched on a grid with every other bone held fixed; a group lists
+# (bone, axis, angles): axis 0 flexion, 1 side (see `constrain_articulation`).
+_TAIL_FLEX = (-50.0, -30.0, -10.0, 10.0, 30.0, 50.0)
+_TAIL_TIP_FLEX = (-85.0, -60.0, -35.0, -10.0, 10.0, 35.0, 60.0, 85.0)  # clipped to the fit's range
+_TAIL_SIDE = (-40.0, -15.0, 15.0, 40.0)
+_HIP_GRID = (-50.0, -35.0, -20.0, -5.0, 10.0, 25.0, 40.0)
+_KNEE_GRID = (-50.0, -25.0, 0.0, 25.0, 50.0)
+_LEG_SEARCH_ORDER = (FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT)
+BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = (
+    ("tail", ((TAIL_BASE, 0, _TAIL_FLEX), (TAIL_BASE, 1, (0.0,) + _TAIL_SIDE), (TAIL_TIP, 0, _TAIL_TIP_FLEX))),
+) + tuple((LEG_NAMES[leg], ((top_bone(leg), 0, _HIP_GRID), (mid_bone(leg), 0, _KNEE_GRID))) for leg in _LEG_SEARCH_ORDER)
+_SEARCH_SPP = 1  # ranking candidates needs no smooth image
+
+
+def grid_candidates(model: ClipModel, entries) -> tuple[torch.Tensor, torch.Tensor]:
+    """The current raw articulation followed by every grid combination of `entries` ((bone, axis,
+    angles in degrees), ...) set in every frame: raw [1 + C, T, 20, 3] and the combinations [C, G] (degrees)."""
+    current = model.articulation.detach()
+    angles = model.to_angles(current)  # [T, 20, 3]
+    combos = torch.cartesian_prod(*[torch.tensor(grid) for _, _, grid in entries]).reshape(-1, len(entries))
+    variants = angles.expand(len(combos), *angles.shape).clone()  # [C, T, 20, 3]
+    for k, (bone, axis, _) in enumerate(entries):
+        variants[:, :, bone, axis] = torch.deg2rad(combos[:, k])[:, None]
+    return torch.cat([current[None], model.to_raw(variants)]), combos
+
+
+def smooth_choice(costs: torch.Tensor, values: torch.Tensor, weight: float) -> torch.Tensor:
+    """Candidate per frame [T] minimising sum_t costs[c_t, t] + weight sum_t |values[c_t+1, t+1] -
+    values[c_t, t]|^2 (costs [C, T], values [C, T, G]), by dynamic programming over the clip;
+    weight 0 picks each frame's cheapest candidate."""
+    if weight <= 0 or costs.shape[1] < 2:
+        return costs.argmin(0)
+    frames = costs.shape[1]
+    total = costs[:, 0].double()  # [C] best cost of a path ending in each candidate
+    back = []
+    for t in range(1, frames):
+        jump = torch.cdist(values[:, t - 1].double(), values[:, t].double()) ** 2  # [C prev, C next]
+        best, arg = (total[:, None] + weight * jump).min(0)
+        back.append(arg)
+        total = best + costs[:, t].double()
+    choice = [int(total.argmin())]
+    for arg in reversed(back):
+        choice.append(int(arg[choice[-1]]))
+    return torch.tensor(choice[::-1])
+
+
+def _choose_per_frame(ctx: FitContext, model: ClipModel, candidates: torch.Tensor, costs: torch.Tensor, values: torch.Tensor) -> int:
+    """Set the articulation to each frame's candidate of the clip-level choice (`smooth_choice`);
+    returns how many frames took another candidate than the first (the current pose)."""
+    frames = candidates.shape[1]
+    choice = smooth_choice(costs, values, ctx.cfg.search_smoothness)
+    model.articulation.copy_(candidates[choice, torch.arange(frames)])
+    return int((choice > 0).sum())
+
+
+@torch.no_grad()
+def search_bones(ctx: FitContext, model: ClipModel, targets: Targets, seed: int) -> dict:
+    """Per group of `BONE_SEARCH_GROUPS` in turn, score every grid combination of the group's
+    angles in every frame (the current pose competes too) and choose one per frame over the
+    clip (`smooth_choice`). Returns, per group, how many frames changed."""
+    frames = model.articulation.shape[0]
+    changed = {}
+    for name, entries in BONE_SEARCH_GROUPS:
+        angles = model.to_angles(model.articulation.detach())  # [T, 20, 3]
+        candidates, combos = grid_candidates(model, entries)
+        costs = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
+        searched = torch.stack([angles[:, bone, axis] for bone, axis, _ in entries], -1)  # [T, G] current, radians
+        values = torch.cat([searched[None], torch.deg2rad(combos)[:, None].expand(-1, frames, -1)])  # [1 + C, T, G]
+        changed[name] = _choose_per_frame(ctx, model, candidates, costs, values)
+    return changed
+
+
+# --------------------------------------------------------------------------- the tail's pivot
+
+# The heuristic skeleton runs the back half of its spine straight from the body's centre to
+# its rear-most point; for a hanging tail that is the tail's tip, so the last bone pivots
+# inside the thigh and cannot raise the tail. Candidate places of that pivot (rest units:
+# +y up, -z back), each tried with a grid of the last bone's angles.
+TAIL_BONE = TAIL_TIP
+TAIL_ROOT_OFFSETS = tuple((0.0, dy, dz) for dy in (0.15, 0.3, 0.45) for dz in (0.0, -0.1))
+# A rear-most point this far (rest units; the longest side is 2) below the back's middle
+# joint is the tip of a hanging tail: the pivot must move, so the heuristic one does not compete
+# (measured: docs/experiments/2026-12-17-fit-package.md).
+HANGING_TAIL_DROP = 0.4
+_BACK_MIDDLE_BONE = BACK_ROOT  # its first joint is the back's middle (the root joint)
+
+
+@torch.no_grad()
+def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, hanging_drop: float = HANGING_TAIL_DROP) -> dict:
+    """Move the tail bone's rest pivot (a clip-wide change of the rig) to the place, the heuristic
+    joint or that joint moved by one of `TAIL_ROOT_OFFSETS`, whose best per-frame tail angles
+    give the lowest clip loss, if that beats the current rig as it is (a hanging tail's
+    heuristic pivot does not compete: the tail bone's end more than `hanging_drop` below the
+    back's middle, see `HANGING_TAIL_DROP`). Returns the chosen offset from the heuristic joint
+    (None: kept) and the losses."""
+    frames = model.articulation.shape[0]
+    skeleton = model.instance.skeleton
+    joint = int(skeleton.bones[TAIL_BONE][0])
+    base = model.rig.base_joints.clone()
+    heuristic = skeleton.joints[joint].to(base.dtype)
+    back_height = float(skeleton.joints[int(skeleton.bones[_BACK_MIDDLE_BONE][0]), 1])
+    hanging = back_height - float(skeleton.joints[int(skeleton.bones[TAIL_BONE][1]), 1]) > hanging_drop
+    current = model.articulation.detach()
+    candidates, _ = grid_candidates(model, ((TAIL_BONE, 0, _TAIL_TIP_FLEX), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE)))  # [1 + C, T, 20, 3]
+    kept = float(frame_costs(ctx, model, targets, seed, current[None], spp=_SEARCH_SPP).sum())
+    at_heuristic = torch.allclose(base[joint], heuristic, atol=1e-6)
+    best = (math.inf if hanging and at_heuristic else kept, None, None)
+    for offset in ((0.0, 0.0, 0.0),) + TAIL_ROOT_OFFSETS:
+        pivot = heuristic + torch.tensor(offset, dtype=base.dtype)
+        if torch.allclose(pivot, base[joint], atol=1e-6):
+            continue  # the current rig: `kept` already
+        model.rig.base_joints.copy_(base)
+        model.rig.base_joints[joint] = pivot
+        costs, choice = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP).min(0)
+        if float(costs.sum()) < best[0]:
+            best = (float(costs.sum()), offset, candidates[choice, torch.arange(frames)])
+    model.rig.base_joints.copy_(base)
+    if best[1] is not None:
+        model.rig.base_joints[joint] = heuristic + torch.tensor(best[1], dtype=base.dtype)
+        model.articulation.copy_(best[2])
+    return {"offset": best[1], "loss": best[0] / frames, "kept_loss": kept / frames, "hanging_tail": hanging}
+
+
+# --------------------------------------------------------------------------- propagation between frames
+
+PROPAGATED_PARTS: tuple[tuple[str, tuple[int, ...]], ...] = (
+    ("tail", (TAIL_TIP, TAIL_BASE, LOINS, BACK_ROOT)),
+) + tuple((LEG_NAMES[leg], leg_bones(leg)) for leg in range(len(LEG_NAMES)))
+"""Parts whose pose `propagate_parts` copies between frames: the tail and the back spine it hangs
+from, and each leg's three bones."""
+_PROPAGATE_SPP = 4  # few candidates: afford the smoother image (1 sample per pixel biases long silhouettes)
+
+
+@torch.no_grad()
+def propagate_parts(ctx: FitContext, model: ClipModel, targets: Targets, seed: int) -> dict:
+    """Per part of `PROPAGATED_PARTS` in turn, score in every frame t the part's raw angles from
+    frames t - reach .. t + reach (the current pose among them; every other bone held) and choose
+    one per frame over the clip (`smooth_choice`). The grid searches only move chosen angles on a
+    grid; this move carries a whole part (twist included) from frames that got it right into the
+    few that did not. Returns, per part, how many frames took another frame's angles."""
+    frames = model.articulation.shape[0]
+    reach = min(ctx.cfg.propagate_reach, frames - 1)
+    offsets = [0] + [o for k in range(1, reach + 1) for o in (-k, k)]
+    index = torch.arange(frames)
+    sources = torch.stack([(index + o).clamp(0, frames - 1) for o in offsets])  # [C, T] frame whose part each candidate takes
+    clamped = (sources == index) & (torch.arange(len(offsets)) > 0)[:, None]  # at the clip's ends: copies of the current pose
+    changed = {}
+    for name, part in PROPAGATED_PARTS:
+        bones = list(part)
+        current = model.articulation.detach()
+        candidates = current.expand(len(offsets), *current.shape).clone()  # [C, T, 20, 3]
+        candidates[:, :, bones] = current[sources][:, :, bones]
+        costs = frame_costs(ctx, model, targets, seed, candidates, spp=_PROPAGATE_SPP)  # [C, T]
+        costs[clamped] = math.inf
+        values = model.to_angles(candidates)[:, :, bones].flatten(2)  # [C, T, 3 * bones]
+        changed[name] = _choose_per_frame(ctx, model, candidates, costs, values)
+    return changed
+
+
+# --------------------------------------------------------------------------- the gait library
+
+LIBRARY_GAITS = ("walk", "trot", "gallop")
+LIBRARY_LEADS = ("right", "left")
+
+
+def pose_library(skeleton, phases: int = 24) -> torch.Tensor:
+    """Euler angles [G, L, phases, 20, 3] of the gait library (G = walk, trot, gallop; L = both
+    leads) at `phases` evenly spaced phases of their cycles, posed for `skeleton`'s proportions."""
+    from ponymitsuba.data.gaits import GaitParams, generate_motion
+
+    poses = [[[generate_motion(GaitParams(gait=gait, phase=k / phases, lead=lead), 1, skeleton).rotations[0] for k in range(phases)]
+              for lead in LIBRARY_LEADS] for gait in LIBRARY_GAITS]
+    return torch.stack([torch.stack([torch.stack(p) for p in lead]) for lead in poses]).float()
+
+
+@torch.no_grad()
+def library_motions(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, count: int = 1, chunk: int = 12) -> list[tuple[torch.Tensor, dict]]:
+    """The gait library's motions that match the clip best and beat the current articulation, at
+    most `count`, best first: (raw articulation [T, 20, 3], what it is). A motion is a gait, a lead,
+    a phase at frame 0 and a phase step per frame (the cycle run forwards or backwards at up to
+    3/24 of a cycle per frame), so the legs start in a temporally coherent pose near the right
+    basin (legs far from their pose sit in another one). Motions of one gait and lead differ in
+    their phase or its step."""
+    frames = model.articulation.shape[0]
+    library = model.to_raw(pose_library(model.instance.skeleton))  # [G, L, P, 20, 3] raw
+    flat = library.reshape(-1, *library.shape[-2:])
+    current = model.articulation.detach()
+    candidates = torch.cat([current[None], flat[:, None].expand(-1, *current.shape)])  # [1 + poses, T, 20, 3]
+    costs = frame_costs(ctx, model, targets, seed, candidates, chunk=chunk)  # per pose: [T] image loss
+    keep_cost, pose_costs = float(costs[0].sum()), costs[1:].reshape(*library.shape[:3], frames)  # [G, L, P, T]
+    phases = library.shape[2]
+    t = torch.arange(frames)
+    phase_steps, phase0s = torch.arange(-3, 4), torch.arange(phases)
+    index = (phase0s[None, :, None] + phase_steps[:, None, None] * t) % phases  # [S, P, T]: each motion's phase per frame
+    totals = pose_costs[:, :, index, t].sum(-1)  # [G, L, S, P]
+    motions = []
+    for flat in torch.argsort(totals.flatten())[: max(1, count)].tolist():
+        g, lead, s, phase0 = np.unravel_index(flat, totals.shape)
+        value = float(totals[g, lead, s, phase0])
+        if value >= keep_cost:
+            break
+        info = {"adopted": True, "gait": LIBRARY_GAITS[g], "lead": LIBRARY_LEADS[lead], "phase0": int(phase0) / phases,
+                "phase_step": int(phase_steps[s]) / phases, "loss": value / frames, "rest_loss": keep_cost / frames}
+        motions.append((library[g, lead, index[s, phase0]], info))
+    return motions
