@@ -209,6 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
                                      "perturbed starts, steps to converge, gradient noise and bias (docs/losses.md)")
     bench_shading.add_arguments(shading_bench)
     shading_bench.set_defaults(func=bench_shading.main)
+    from ponymitsuba.bench import fit as bench_fit
+
+    fit_bench = bench.add_parser("fit", help="fit on many rendered clips with ground truth (horse gallop from other starts and cameras, the "
+                                 "built-in animal in each gait): mask IoU, PCK@0.1 all and visible, leg-swap rate, seconds per phase")
+    bench_fit.add_arguments(fit_bench)
+    fit_bench.set_defaults(func=bench_fit.main)
 
     mesh = sub.add_parser("mesh", help="instance mesh tools").add_subparsers(dest="mesh_command", required=True)
     clean = mesh.add_parser("clean", help="clean a mesh and print what changed")

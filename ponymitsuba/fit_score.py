@@ -24,7 +24,7 @@ from PIL import Image
 from ponymitsuba.errors import InputError
 from ponymitsuba.metrics import mask_iou, pck
 
-__all__ = ["project_points", "rasterise_silhouette", "score_fit"]
+__all__ = ["fit_keypoints", "project_points", "rasterise_silhouette", "score_fit"]
 
 
 def project_points(projection: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -61,6 +61,17 @@ def _clip_mask(clip_dir: Path, frame: int) -> np.ndarray:
 
 def score_fit(fit_dir: str | Path, clip_dir: str | Path) -> dict:
     """Mask IoU per frame and (with ground truth landmarks) PCK@0.1 of the fit in `fit_dir`."""
+    return _score(fit_dir, clip_dir)[0]
+
+
+def fit_keypoints(fit_dir: str | Path, clip_dir: str | Path) -> dict | None:
+    """The landmarks of the fit in `fit_dir` and of the clip's ground truth, as `score_fit` scores
+    them: {"predicted", "target": [T, K, 2] pixels, "visible": [T, K] bool, "boxes": [T, 4]}
+    (None when the clip has no ground-truth landmarks)."""
+    return _score(fit_dir, clip_dir)[1]
+
+
+def _score(fit_dir: str | Path, clip_dir: str | Path) -> tuple[dict, dict | None]:
     from ponymitsuba.mesh.io import load_mesh
 
     fit_dir, clip_dir = Path(fit_dir), Path(clip_dir)
@@ -91,6 +102,8 @@ def score_fit(fit_dir: str | Path, clip_dir: str | Path) -> dict:
             visible.append(keypoints[:, 2] > 0)
             boxes.append(truth["boxes"][frame])
     scores = {"mask_iou": float(np.mean(ious)), "mask_iou_per_frame": [float(i) for i in ious], "frames": len(ious)}
-    if landmarks is not None:
-        scores["pck@0.1"] = pck(np.stack(predicted), np.stack(target), np.stack(visible), np.asarray(boxes, dtype=np.float64))
-    return scores
+    if landmarks is None:
+        return scores, None
+    keypoints = {"predicted": np.stack(predicted), "target": np.stack(target), "visible": np.stack(visible), "boxes": np.asarray(boxes, dtype=np.float64)}
+    scores["pck@0.1"] = pck(keypoints["predicted"], keypoints["target"], keypoints["visible"], keypoints["boxes"])
+    return scores, keypoints

@@ -1,0 +1,240 @@
+"""`ponymitsuba bench fit`: `fit` on many rendered clips with ground truth, scored from its files.
+
+Issue 17's table: every schedule change is to be chosen on it, not on one clip. The clips
+(`CLIPS`) are rendered once into a cache folder (--cache, default under --out) and reused:
+
+* the real horse gallop (`shared_data_dir()/horse_gallop/horse_gallop.npz`, its rest mesh given
+  to the fit as a PLY) from start frames 12, 24 and 36 (never the README clip, frames 0-9 seen
+  from the side) and cameras at the near side 60-90 degrees from the head, three-quarter views
+  (front and rear), a higher elevation and the far side;
+* the built-in animal with drawn proportions (`render video`'s default mesh) in each gait of
+  `GAITS` but the gallop (walk, trot, jump, eat, idle).
+
+Azimuth 0 looks at the head (+z), 90 at the animal's left side (+x), 270 at its right. Each
+clip is fitted by `fit_clip` with one `FitConfig` (the defaults, or --set KEY=VALUE) and scored
+by `fit_score` from poses.json and meshes/ alone: mask IoU, PCK@0.1 over the 20 landmarks
+(occluded ones included, "all") and over the visible ones (the paper's), the leg-swap rate
+(`metrics.leg_swap_rate`: the share of frames whose PCK rises when the left and right legs'
+landmarks are exchanged) and the seconds of each phase (metrics.json's `search.seconds`).
+Per clip and summarised (min, mean). Written under --out: fit_bench.json, fit_bench.md, and
+each clip's fit in fits/<clip>/.
+
+    ponymitsuba bench fit --out out/bench-fit                   # every clip (about 7 min each)
+    ponymitsuba bench fit --clips horse_s12_near70,walk --out out/bench-fit-quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ponymitsuba.errors import InputError
+
+
+@dataclass(frozen=True)
+class BenchClip:
+    """One benchmark clip: what is rendered and from where."""
+
+    name: str
+    source: str  # "horse" (the real gallop) or "builtin" (the built-in animal in `gait`)
+    azimuth: float  # degrees (0: the head, 90: the animal's left side)
+    elevation: float  # degrees above the ground plane
+    start: int = 0  # first frame of the horse sequence
+    gait: str | None = None  # the built-in animal's gait
+    seed: int = 0  # light, albedo, background, distance (and the built-in animal's proportions and gait parameters)
+
+
+CLIPS: tuple[BenchClip, ...] = (
+    BenchClip("horse_s12_near70", "horse", 70.0, 10.0, start=12, seed=1),
+    BenchClip("horse_s24_near85", "horse", 85.0, 5.0, start=24, seed=2),
+    BenchClip("horse_s36_near60", "horse", 60.0, 15.0, start=36, seed=3),
+    BenchClip("horse_s12_front45", "horse", 45.0, 15.0, start=12, seed=4),
+    BenchClip("horse_s24_rear135", "horse", 135.0, 20.0, start=24, seed=5),
+    BenchClip("horse_s36_high75", "horse", 75.0, 40.0, start=36, seed=6),
+    BenchClip("horse_s24_far290", "horse", 290.0, 10.0, start=24, seed=7),
+    BenchClip("walk", "builtin", 70.0, 10.0, gait="walk", seed=11),
+    BenchClip("trot", "builtin", 110.0, 15.0, gait="trot", seed=12),
+    BenchClip("jump", "builtin", 285.0, 10.0, gait="jump", seed=13),
+    BenchClip("eat", "builtin", 60.0, 20.0, gait="eat", seed=14),
+    BenchClip("idle", "builtin", 250.0, 15.0, gait="idle", seed=15),
+)
+"""The benchmark's clips (none the README clip: the horse gallop's frames 0-9 seen from the side)."""
+
+
+@dataclass
+class FitBenchConfig:
+    """What the benchmark renders and how it fits."""
+
+    clips: tuple[str, ...] = tuple(c.name for c in CLIPS)
+    """Names of `CLIPS` to run."""
+    frames: int = 10
+    """Frames per clip."""
+    resolution: int = 256
+    """Rendered frame size (pixels)."""
+    spp: int = 16
+    """Samples per pixel of the rendered clips."""
+    fit_set: tuple[str, ...] = ()
+    """`FitConfig` overrides KEY=VALUE for every fit, as `fit --set` (the rest: its defaults)."""
+    cache: str | None = None
+    """Folder of the rendered clips (None: <out>/clips)."""
+
+
+def _clip(name: str) -> BenchClip:
+    for clip in CLIPS:
+        if clip.name == name:
+            return clip
+    raise InputError(f"bench fit: unknown clip {name!r}; the clips are {', '.join(c.name for c in CLIPS)}")
+
+
+def render_bench_clip(clip: BenchClip, cfg: FitBenchConfig, cache: Path) -> tuple[Path, str]:
+    """Render `clip` into `cache/<name>` (frames already there are kept) and return its folder and
+    the mesh the fit is given (the horse's rest mesh as a PLY, or the built-in animal's source)."""
+    from ponymitsuba.dataset.video import VideoConfig, run_video
+
+    folder = cache / clip.name
+    view = {"azimuth_range": [clip.azimuth, clip.azimuth], "elevation_range": [clip.elevation, clip.elevation]}
+    common = {"frames": cfg.frames, "resolution": cfg.resolution, "spp": cfg.spp, "seed": clip.seed, **view}
+    if clip.source == "horse":
+        from ponymitsuba.mesh.io import save_mesh
+        from ponymitsuba.mesh.types import TriMesh
+        from ponymitsuba.shared_data import shared_data_dir
+
+        sequence = shared_data_dir() / "horse_gallop" / "horse_gallop.npz"
+        if not sequence.exists():
+            raise InputError("the horse gallop is missing (shared data)", sequence)
+        run_video(VideoConfig(source="mesh_sequence", sequence=str(sequence), start=clip.start, **common), folder / "clip")
+        mesh = cache / "horse_rest.ply"
+        if not mesh.exists():
+            data = np.load(sequence)
+            save_mesh(mesh, TriMesh(data["rest_vertices"], data["faces"]))
+        return folder / "clip", str(mesh)
+    if clip.source != "builtin":
+        raise InputError(f"bench fit: clip {clip.name!r} has an unknown source {clip.source!r}")
+    run_video(VideoConfig(source="gait", gait=clip.gait, **common), folder / "clip")
+    truth = json.loads((folder / "clip" / "ground_truth.json").read_text())
+    return folder / "clip", truth["source"]["mesh"]
+
+
+def clip_scores(fit_dir: Path, clip_dir: Path) -> dict:
+    """The benchmark's figures of one fit, from its files: mask IoU, PCK@0.1 over all and over the
+    visible landmarks, the leg-swap rate, and the fit's seconds (in all and per phase)."""
+    from ponymitsuba.fit_score import fit_keypoints, score_fit
+    from ponymitsuba.metrics import LANDMARK_LEFT_RIGHT_SWAP, leg_swap_rate, pck
+
+    scores = score_fit(fit_dir, clip_dir)
+    keypoints = fit_keypoints(fit_dir, clip_dir)
+    metrics = json.loads((fit_dir / "metrics.json").read_text())
+    row = {"mask_iou": scores["mask_iou"], "seconds": float(metrics["seconds"]), "phase_seconds": metrics["search"]["seconds"]}
+    if keypoints is not None:
+        predicted, target, visible, boxes = (keypoints[k] for k in ("predicted", "target", "visible", "boxes"))
+        every = np.ones_like(visible)
+        row["pck_all"] = pck(predicted, target, every, boxes)
+        row["pck_visible"] = scores["pck@0.1"]
+        row["leg_swap_rate"] = leg_swap_rate(predicted, target, every, boxes, LANDMARK_LEFT_RIGHT_SWAP)
+    return row
+
+
+SUMMARISED = ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate", "seconds")
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Min and mean over the clips of each figure of `SUMMARISED` (those the clips have)."""
+    summary = {}
+    for key in SUMMARISED:
+        values = [row[key] for row in rows if key in row]
+        if values:
+            summary[key] = {"min": float(np.min(values)), "mean": float(np.mean(values))}
+    return summary
+
+
+def run(cfg: FitBenchConfig, out: str | Path, progress=None, show_progress: bool = False) -> dict:
+    """Render (or reuse) and fit every clip of `cfg`; returns the report (rows and summary)."""
+    from ponymitsuba.config import apply_overrides
+    from ponymitsuba.train.fit import FitConfig, fit_clip
+
+    out = Path(out)
+    cache = Path(cfg.cache) if cfg.cache else out / "clips"
+    clips = [_clip(name) for name in cfg.clips]
+    if not clips:
+        raise InputError("bench fit: no clips")
+    fit_cfg = apply_overrides(FitConfig(), cfg.fit_set)
+    fit_cfg.validate()
+    started, rows = time.perf_counter(), []
+    for clip in clips:
+        clip_dir, mesh = render_bench_clip(clip, cfg, cache)
+        fit_dir = out / "fits" / clip.name
+        fit_clip(clip_dir, mesh, fit_dir, fit_cfg, show_progress=show_progress)
+        row = {"clip": clip.name, **asdict(clip), **clip_scores(fit_dir, clip_dir)}
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+    return {"config": asdict(cfg), "fit_config": asdict(fit_cfg), "rows": rows, "summary": summarise(rows), "seconds": time.perf_counter() - started}
+
+
+def _cell(value) -> str:
+    return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
+def markdown_table(report: dict) -> str:
+    """The per-clip rows and the summary as a Markdown table (phase seconds in the last column)."""
+    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | seconds | seconds per phase |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for row in report["rows"]:
+        phases = ", ".join(f"{k} {v:.0f}" for k, v in row["phase_seconds"].items())
+        lines.append(f"| {row['clip']} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:4]) + f" | {row['seconds']:.0f} | {phases} |")
+    for stat in ("min", "mean"):
+        cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in SUMMARISED]
+        lines.append(f"| **{stat}** | " + " | ".join(cells[:4]) + f" | {cells[4]} | |")
+    return "\n".join(lines)
+
+
+def write_outputs(report: dict, out: str | Path) -> list[str]:
+    from ponymitsuba.io.atomic import write_text_atomic
+
+    out = Path(out)
+    write_text_atomic(out / "fit_bench.json", json.dumps(report, indent=1))
+    write_text_atomic(out / "fit_bench.md", f"`fit` on {len(report['rows'])} clips, {report['seconds']:.0f} s in all.\n\n" + markdown_table(report) + "\n")
+    return ["fit_bench.json", "fit_bench.md"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = FitBenchConfig()
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--out", default="out/bench-fit", help="folder of fit_bench.json, fit_bench.md and fits/ (default out/bench-fit)")
+    parser.add_argument("--clips", default=",".join(defaults.clips), help=f"clips, comma-separated (default all: {', '.join(defaults.clips)})")
+    parser.add_argument("--cache", default=None, help="folder of the rendered clips, reused between runs (default OUT/clips)")
+    parser.add_argument("--frames", type=int, default=defaults.frames, help=f"frames per clip (default {defaults.frames})")
+    parser.add_argument("--resolution", type=int, default=defaults.resolution, help=f"rendered frame size (default {defaults.resolution})")
+    parser.add_argument("--spp", type=int, default=defaults.spp, help=f"samples per pixel of the clips (default {defaults.spp})")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a FitConfig field for every fit (repeatable; VALUE is JSON, else a string)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = FitBenchConfig(clips=tuple(filter(None, args.clips.split(","))), frames=args.frames, resolution=args.resolution, spp=args.spp,
+                         fit_set=tuple(args.set), cache=args.cache)
+
+    def progress(row):
+        if not args.json:
+            print(f"  {row['clip']}: mask IoU {row['mask_iou']:.3f}, PCK visible {_cell(row.get('pck_visible'))}, "
+                  f"leg swaps {_cell(row.get('leg_swap_rate'))} ({row['seconds']:.0f} s)", file=sys.stderr)
+
+    report = run(cfg, args.out, progress, show_progress=not (args.quiet or args.json))
+    written = write_outputs(report, args.out)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(markdown_table(report))
+        print(f"{report['seconds']:.0f} s; wrote {', '.join(written)} under {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m ponymitsuba.bench.fit", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    sys.exit(main(parser.parse_args()))

@@ -1,0 +1,50 @@
+"""`ponymitsuba bench fit`: a smoke run on one tiny clip (2 frames, minimal steps)."""
+
+import json
+
+import pytest
+
+from ponymitsuba.bench import fit as bench_fit
+from ponymitsuba.errors import InputError
+
+TINY_FIT = ("resolution=32", "coarse_resolution=32", "hypotheses=1", "hypothesis_steps=1", "candidates=0", "coarse_steps=2", "fine_steps=1",
+            "pose_library=false", "bone_search=false", "leg_swaps=false", "tail_root_search=false", "propagate_reach=0")
+
+
+def test_bench_fit_smoke(tmp_path, capsys):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    bench_fit.add_arguments(parser)
+    args = parser.parse_args(["--clips", "walk", "--frames", "2", "--resolution", "64", "--spp", "2", "--out", str(tmp_path / "out"),
+                              "--cache", str(tmp_path / "cache"), "--json", *(x for pair in TINY_FIT for x in ("--set", pair))])
+    assert bench_fit.main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    (row,) = report["rows"]
+    assert row["clip"] == "walk" and row["gait"] == "walk"
+    for key in ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate"):
+        assert 0.0 <= row[key] <= 1.0, (key, row)
+    assert {"headings", "coarse", "fine"} <= row["phase_seconds"].keys()
+    assert set(report["summary"]) == set(bench_fit.SUMMARISED)
+    assert report["summary"]["mask_iou"]["min"] == row["mask_iou"]
+    assert report["fit_config"]["coarse_steps"] == 2
+    table = (tmp_path / "out" / "fit_bench.md").read_text()
+    assert "| walk |" in table and "**mean**" in table
+    # The rendered clip is cached: a second run renders nothing again.
+    frame = tmp_path / "cache" / "walk" / "clip" / "0000000_rgb.png"
+    written = frame.stat().st_mtime_ns
+    cfg = bench_fit.FitBenchConfig(clips=("walk",), frames=2, resolution=64, spp=2, fit_set=TINY_FIT, cache=str(tmp_path / "cache"))
+    bench_fit.run(cfg, tmp_path / "again")
+    assert frame.stat().st_mtime_ns == written
+
+
+def test_the_clips_are_not_the_readme_clip_and_cover_every_gait():
+    from ponymitsuba.data.gaits import GAITS
+
+    horse = [c for c in bench_fit.CLIPS if c.source == "horse"]
+    assert len(bench_fit.CLIPS) >= 8 and all(c.start > 0 for c in horse)  # the README clip: frames 0-9
+    assert {c.start for c in horse} == {12, 24, 36}
+    assert {c.gait for c in bench_fit.CLIPS if c.source == "builtin"} == set(GAITS) - {"gallop"}
+    assert len({c.name for c in bench_fit.CLIPS}) == len(bench_fit.CLIPS)
+    with pytest.raises(InputError, match="unknown clip"):
+        bench_fit.run(bench_fit.FitBenchConfig(clips=("nope",)), "unused")
