@@ -81,6 +81,10 @@ class PbrOptions:
     sun: bool = True
     sppi: int = 0
 
+    def __post_init__(self) -> None:
+        if self.envmap_resolution is not None:  # a list from a config file: hashable for the scene cache
+            object.__setattr__(self, "envmap_resolution", tuple(self.envmap_resolution))
+
     def validate(self) -> None:
         if self.integrator not in INTEGRATORS:
             raise InputError(f"pbr integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
