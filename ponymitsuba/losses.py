@@ -139,18 +139,20 @@ def rgb_l1(pred_rgb: torch.Tensor, target_rgb: torch.Tensor, weight: torch.Tenso
     return _per_frame_mean((pred_rgb - target_rgb).abs() * weight[:, None])
 
 
-def articulation_smoothness(angles: torch.Tensor) -> torch.Tensor:
+def articulation_smoothness(angles: torch.Tensor, dim: int = 1) -> torch.Tensor:
     """Scalar MSE of consecutive articulation velocities over a clip.
 
     angles [N, K, ...] (N clips of K frames, e.g. [N, K, 20, 3] bone Euler
-    angles); velocity v_t = a_{t+1} - a_t; the loss is mean((v_{t+1} - v_t)^2),
+    angles), or with `dim` 0 one clip [K, ...] (`fit`'s); velocity v_t =
+    a_{t+1} - a_t along the frames; the loss is mean((v_{t+1} - v_t)^2),
     i.e. it penalises acceleration, not steady motion. 0 for clips of fewer
     than 3 frames.
     """
-    if angles.shape[1] < 3:
+    frames = angles.shape[dim]
+    if frames < 3:
         return angles.sum() * 0.0
-    velocity = angles[:, 1:] - angles[:, :-1]
-    return ((velocity[:, 1:] - velocity[:, :-1]) ** 2).mean()
+    velocity = angles.narrow(dim, 1, frames - 1) - angles.narrow(dim, 0, frames - 1)
+    return ((velocity.narrow(dim, 1, frames - 2) - velocity.narrow(dim, 0, frames - 2)) ** 2).mean()
 
 
 def articulation_regulariser(angles: torch.Tensor) -> torch.Tensor:

@@ -52,7 +52,7 @@ def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: b
     if articulate:
         rotations = model.rotations()
         if frames > 2:
-            loss = loss + cfg.smooth_weight * losses.articulation_smoothness(rotations[None])
+            loss = loss + cfg.smooth_weight * losses.articulation_smoothness(rotations, dim=0)
         loss = loss + cfg.articulation_weight * losses.articulation_regulariser(rotations) + cfg.rig_weight * model.rig.regulariser()
     if not torch.isfinite(loss):
         raise FloatingPointError(f"the fitting loss became NaN or Inf ({ {k: v.tolist() for k, v in terms.items()} })")
