@@ -61,8 +61,9 @@ class ShadingBenchConfig:
     """Image side in pixels."""
     steps: int = 30
     """Adam steps of each fit."""
-    starts: int = 2
-    """Perturbed starts fitted per combination (errors and times are their means)."""
+    starts: int = 1
+    """Perturbed starts fitted per combination (errors and times are their means; each frame of a start has its own
+    perturbation). One by default: a pbr fit of 30 steps takes about a minute here."""
     seeds: int = 4
     """Render seeds of the gradient noise and bias estimate."""
     spp: int = 4
@@ -348,13 +349,15 @@ def _write_plots(report: dict, out: Path) -> list[str]:
 
     rows = report["rows"]
     models = list(dict.fromkeys(r["model"] for r in rows))
+    kinds = list(dict.fromkeys(r["kind"] for r in rows))
     written = []
     figure, axes = plt.subplots(1, len(models), figsize=(6 * len(models), 4.5), squeeze=False)
     for ax, model in zip(axes[0], models):
         for row in (r for r in rows if r["model"] == model):
-            ax.plot(row["trace"], label=f"{row['kind']} {row['space']}", linestyle="-" if row["space"] == "linear" else "--")
+            ax.plot(row["trace"], label=f"{row['kind']} {row['space']}", color=f"C{kinds.index(row['kind']) % 10}",
+                    linestyle="-" if row["space"] == "linear" else "--")
         ax.axhline(report["config"]["converge_fraction"], color="grey", linewidth=0.8)
-        ax.set(title=f"{model}: mean relative error", xlabel="Adam step", ylabel="error / error at start", yscale="log")
+        ax.set(title=f"{model}: mean relative error (dashed: sRGB)", xlabel="Adam step", ylabel="error / error at start", yscale="log")
         ax.legend(fontsize=7, ncol=2)
     figure.tight_layout()
     figure.savefig(out / "convergence.png", dpi=110)
