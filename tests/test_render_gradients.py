@@ -239,3 +239,25 @@ def test_batched_engine_matches_per_frame_reference(mode):
     fast = torch.stack([run("batched", s)[1] for s in range(40, 46)]).mean(0)
     ref = torch.stack([run("per_frame", s)[1] for s in range(40, 46)]).mean(0)
     assert (fast - ref).norm() < 0.05 * ref.norm(), (fast, ref)
+
+
+def test_per_frame_shading_keeps_each_frames_normals_gradient():
+    """Shading, per-frame engine: frame 1's vertex gradient must not depend on frame 0's loss weight.
+
+    A frame's backward pass frees the graph of every live scene it touches, the smooth normals of
+    the other frames' meshes included: frames after the first are written again before their own
+    backward pass (before, frame 1's gradient changed by up to a third when frame 0 was in the loss)."""
+    verts = torch.stack([BASE, BASE + torch.tensor([0.05, 0.0, 0.0])])
+
+    def frame1_grad(weight0: float) -> torch.Tensor:
+        v = verts.clone().requires_grad_()
+        settings = RenderSettings(mode="shading", seed=3, engine="per_frame", width=48, height=48, spp=4, spp_grad=8,
+                                  silhouette_samples=4096)
+        img = render(v, FACES, CAMERA, LIGHT, torch.tensor([0.6, 0.5, 0.4]), settings)
+        per_frame = img[..., :3].mean(dim=(1, 2, 3))
+        (weight0 * per_frame[0] + per_frame[1]).backward()
+        return v.grad[1]
+
+    alone, beside = frame1_grad(0.0), frame1_grad(10.0)
+    assert alone.norm() > 0
+    assert torch.allclose(beside, alone, rtol=1e-4, atol=1e-6 * float(alone.abs().max())), float((beside - alone).abs().max() / alone.abs().max())

@@ -130,11 +130,11 @@ class PerFrameBackend:
             if not grad[b].any():
                 continue
             written, generation = state[b]
-            # pbr: a frame's backward pass dispatches over the emitters, BSDFs and shapes of every
-            # scene and frees the graph it touched, including this frame's derived parameters
-            # (the sun's transform, the map's texture, the BSDF's specular, the smooth normals):
-            # write the frame again after another frame's backward pass.
-            if scene.generation != generation or (ran and self.key.mode == "pbr"):
+            # A frame's backward pass dispatches over the emitters, BSDFs and shapes of every scene
+            # and frees the graph it touched, including this frame's derived parameters (the smooth
+            # normals in every shaded mode; pbr: also the sun's transform, the map's texture, the
+            # BSDF's specular): write the frame again after another frame's backward pass.
+            if scene.generation != generation or ran:
                 written = self._write(scene, arrays, b)
             ran = True
             for value in written.values():
