@@ -20,6 +20,9 @@ from ponymitsuba.io.atomic import write_text_atomic
 
 __all__ = ["loss_curve_svg", "motion_strip", "write_demo_report"]
 
+# The demo's phase order (train.demo.PHASES; not imported: the report must not pull in the training code).
+_PHASE_ORDER = {p: i for i, p in enumerate(("animal", "dataset", "stage1", "stage2", "evaluate", "fit", "generate", "export", "report"))}
+
 
 def _read_jsonl(path: Path) -> list[dict]:
     if not path.is_file():
@@ -160,7 +163,7 @@ def write_demo_report(out: str | os.PathLike, path: str | os.PathLike) -> Path:
     files = out / "report_files"
     files.mkdir(parents=True, exist_ok=True)
     phases = {}
-    for marker in sorted((out / ".demo").glob("*.json")):
+    for marker in sorted((out / ".demo").glob("*.json"), key=lambda p: (_PHASE_ORDER.get(p.stem, len(_PHASE_ORDER)), p.stem)):
         record = json.loads(marker.read_text())
         if "phase" in record:
             phases[record["phase"]] = record

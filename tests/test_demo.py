@@ -99,3 +99,17 @@ def test_bad_arguments_are_refused(tmp_path):
         D.run_main_demo(tmp_path, TINY, only=("stage3",), log=lambda _: None)
     with pytest.raises(InputError, match="heldout"):
         D.run_main_demo(tmp_path, D.DemoPreset(clips=2, heldout=2), log=lambda _: None)
+
+
+def test_loss_curve_svg_scales_and_skips_bad_values():
+    from ponymitsuba.report import loss_curve_svg
+
+    assert loss_curve_svg([0], [1.0], "one point") == ""
+    assert loss_curve_svg([0, 1, 2], [float("nan"), 1.0, float("inf")], "one finite") == ""
+    linear = loss_curve_svg([0, 1, 2], [3.0, 2.0, 1.0], "linear")
+    assert "(log)" not in linear and ">3<" in linear and ">1<" in linear  # axis labels: the max and the min
+    log = loss_curve_svg([0, 10, 20], [100.0, 10.0, 1.0], "log")
+    assert "(log)" in log and ">100<" in log
+    # the curve's first point is top-left, the last bottom-right of the plot box (48..410 x 22..174)
+    first, *_, last = log.split('points="')[1].split('"')[0].split()
+    assert first == "48.0,22.0" and last == "410.0,174.0"
