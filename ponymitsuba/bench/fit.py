@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ponymitsuba.bench import print_report, run_as_script
 from ponymitsuba.errors import InputError
 
 
@@ -225,16 +226,9 @@ def main(args: argparse.Namespace) -> int:
                   f"leg swaps {_cell(row.get('leg_swap_rate'))} ({row['seconds']:.0f} s)", file=sys.stderr)
 
     report = run(cfg, args.out, progress, show_progress=not (args.quiet or args.json))
-    written = write_outputs(report, args.out)
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(markdown_table(report))
-        print(f"{report['seconds']:.0f} s; wrote {', '.join(written)} under {args.out}")
+    print_report(report, args.json, markdown_table(report), write_outputs(report, args.out), args.out)
     return 0
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m ponymitsuba.bench.fit", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    sys.exit(main(parser.parse_args()))
+    run_as_script("fit", __doc__, add_arguments, main)
