@@ -2,15 +2,16 @@
 
 A clip of the built-in animal (a gallop, known root pose, bone rotations, albedo and light) is
 rendered with many samples under each light model ("shading": the Lambertian + ambient model
-the training uses; "pbr": Mitsuba's path tracer with shadows, sun and uniform sky). For each
-(light model x image loss x colour space), `starts` perturbed copies of the truth are fitted
-back with Adam through `losses.image_loss` alone (region "full" by default: the composited
-colour carries the silhouette's gradient too, also in "pbr" whose alpha has none), and:
+the training uses; "pbr": Mitsuba's path tracer with shadows, sun and uniform sky, diffuse
+BSDF; "principled": the same with the principled BSDF, whose roughness is fitted too). For
+each (light model x image loss x colour space), `starts` perturbed copies of the truth are
+fitted back with Adam through `losses.image_loss` alone (region "full" by default: the
+composited colour carries the silhouette's gradient too, also in "pbr" whose alpha has none),
+and:
 
 * errors against the truth at the end: posed vertices (mean distance, mesh units; the animal is
   about 2 long), root rotation (deg), bone rotations (mean |Euler difference|, deg), albedo
-  (mean |linear difference|), light direction (deg; "shading" only: "pbr" does not
-  differentiate its light in this version of the bridge, so there the light stays the truth);
+  (mean |linear difference|), light direction (deg), roughness ("principled");
 * steps and seconds to converge: the first step at which the mean over the fitted groups of
   (error / error at the start) falls to `converge_fraction` (None: not within the steps);
 * gradient noise at the first start: sqrt(sum of the per-parameter variances over `seeds`
@@ -40,15 +41,16 @@ import torch
 
 from ponymitsuba.errors import InputError
 
-LIGHT_MODELS = ("shading", "pbr")
+LIGHT_MODELS = ("shading", "pbr", "principled")
 
 
 @dataclass
 class ShadingBenchConfig:
     """Size of the shading benchmark (the defaults run in about 20 minutes on 2 shared cores)."""
 
-    models: tuple[str, ...] = LIGHT_MODELS
-    """Light models the clip is rendered and fitted with: "shading" and / or "pbr"."""
+    models: tuple[str, ...] = ("shading", "pbr")
+    """Light models the clip is rendered and fitted with: "shading" (Lambertian + ambient), "pbr" (path traced,
+    diffuse BSDF) and / or "principled" (path traced, principled BSDF: its roughness is fitted too)."""
     kinds: tuple[str, ...] = ("l1", "l2", "charbonnier", "ssim", "ms_ssim", "gradient")
     """Image losses (`losses.ImageLossSettings.kind`)."""
     spaces: tuple[str, ...] = ("linear", "srgb")
@@ -81,7 +83,11 @@ class ShadingBenchConfig:
     albedo_logit: float = 0.5
     """Standard deviation of the albedo's perturbation in logit space."""
     light_deg: float = 20.0
-    """Perturbation of the light direction (degrees about a random axis; "shading" only)."""
+    """Perturbation of the light direction (degrees about a random axis)."""
+    roughness: float = 0.4
+    """True roughness of the "principled" model."""
+    roughness_logit: float = 1.0
+    """Standard deviation of the roughness's perturbation in logit space ("principled")."""
     lr: float = 0.02
     """Adam learning rate (radians, mesh units, logits)."""
     converge_fraction: float = 0.4
@@ -114,6 +120,7 @@ class _Truth:
     root_translation: torch.Tensor  # [F, 3]
     albedo: torch.Tensor  # [3] linear
     light: torch.Tensor  # [3] unit, towards the light (world)
+    roughness: float = 0.4
     ambient: float = 0.3
     diffuse: float = 0.7
     images: dict = field(default_factory=dict)  # model -> [F, R, R, 4] target render
@@ -135,7 +142,8 @@ class _Clip:
         root = torch.zeros(frames, 3)
         root[:, 1] = torch.linspace(1.3, 1.7, frames)  # about side-on, turning a little
         self.truth = _Truth(rotations=rotations, root_rotation=root, root_translation=torch.zeros(frames, 3),
-                            albedo=torch.tensor([0.55, 0.40, 0.28]), light=torch.nn.functional.normalize(torch.tensor([0.4, 0.8, 0.5]), dim=0))
+                            albedo=torch.tensor([0.55, 0.40, 0.28]), light=torch.nn.functional.normalize(torch.tensor([0.4, 0.8, 0.5]), dim=0),
+                            roughness=float(cfg.roughness))
         self.faces = torch.as_tensor(self.instance.mesh.faces)
         self.cameras = torch.tensor(Camera.orbit(0.0, 10.0, 6.5).world_to_camera, dtype=torch.float32).expand(frames, 4, 4).contiguous()
         self.frames = frames
@@ -144,15 +152,20 @@ class _Clip:
         return self.instance.pose(rotations, root_rotation, root_translation).float()
 
     def render(self, model: str, resolution: int, spp: int, seed: int, rotations, root_rotation, root_translation, albedo, light,
-               silhouette_samples: int = 4096) -> torch.Tensor:
-        """[F, R, R, 4] premultiplied linear colour + alpha."""
-        from ponymitsuba.render import Lights, RenderSettings, render
+               roughness=None, silhouette_samples: int = 4096) -> torch.Tensor:
+        """[F, R, R, 4] premultiplied linear colour + alpha (roughness: a scalar tensor, "principled" only)."""
+        from ponymitsuba.render import Lights, PbrMaterial, RenderSettings, render
+        from ponymitsuba.scenes.pbr import PbrOptions
 
-        settings = RenderSettings(width=resolution, height=resolution, mode=model, spp=spp, spp_grad=spp, seed=seed,
-                                  silhouette_samples=silhouette_samples)
+        options = PbrOptions(bsdf="principled") if model == "principled" else PbrOptions()
+        settings = RenderSettings(width=resolution, height=resolution, mode="shading" if model == "shading" else "pbr", spp=spp, spp_grad=spp,
+                                  seed=seed, silhouette_samples=silhouette_samples, pbr=options)
         vertices = self.vertices(rotations, root_rotation, root_translation)
         lights = Lights(direction=light, ambient=torch.tensor(self.truth.ambient), diffuse=torch.tensor(self.truth.diffuse))
-        return render(vertices, self.faces, self.cameras, lights, albedo.expand(vertices.shape[1], 3), settings)
+        material = None
+        if model == "principled":
+            material = PbrMaterial(roughness=torch.as_tensor(self.truth.roughness if roughness is None else roughness, dtype=torch.float32))
+        return render(vertices, self.faces, self.cameras, lights, albedo.expand(vertices.shape[1], 3), settings, material=material)
 
 
 # --------------------------------------------------------------------------- fitting
@@ -193,8 +206,12 @@ class _Params(torch.nn.Module):
         albedo_logit = torch.logit(truth.albedo) + cfg.albedo_logit * torch.randn(3, generator=generator)
         self.albedo_raw = torch.nn.Parameter(albedo_logit)
         light = _compose_axis_angle(_random_rotation(1, cfg.light_deg, generator), torch.zeros(1, 3))
-        direction = (_axis_angle_matrix(light)[0].float() @ truth.light) if model == "shading" else truth.light.clone()
-        self.light = torch.nn.Parameter(direction, requires_grad=model == "shading")
+        self.light = torch.nn.Parameter(_axis_angle_matrix(light)[0].float() @ truth.light)
+        roughness_logit = math.log(truth.roughness / (1.0 - truth.roughness)) + cfg.roughness_logit * float(torch.randn(1, generator=generator))
+        self.roughness_raw = torch.nn.Parameter(torch.tensor(roughness_logit), requires_grad=model == "principled")
+
+    def roughness(self) -> torch.Tensor | None:
+        return torch.sigmoid(self.roughness_raw) if self.roughness_raw.requires_grad else None
 
     def albedo(self) -> torch.Tensor:
         return torch.sigmoid(self.albedo_raw)
@@ -203,9 +220,10 @@ class _Params(torch.nn.Module):
         return torch.nn.functional.normalize(self.light, dim=0)
 
     def groups(self) -> dict[str, list[torch.nn.Parameter]]:
-        groups = {"root": [self.root_rotation, self.root_translation], "bones": [self.rotations], "albedo": [self.albedo_raw]}
-        if self.light.requires_grad:
-            groups["light"] = [self.light]
+        groups = {"root": [self.root_rotation, self.root_translation], "bones": [self.rotations], "albedo": [self.albedo_raw],
+                  "light": [self.light]}
+        if self.roughness_raw.requires_grad:
+            groups["roughness"] = [self.roughness_raw]
         return groups
 
     def errors(self, clip: _Clip) -> dict[str, float]:
@@ -220,13 +238,14 @@ class _Params(torch.nn.Module):
                 "bones_deg": float(torch.rad2deg((self.rotations - truth.rotations).abs()).mean()),
                 "albedo": float((self.albedo() - truth.albedo).abs().mean()),
             }
-            if self.light.requires_grad:
-                out["light_deg"] = float(torch.rad2deg(torch.arccos((self.direction() @ truth.light).clamp(-1.0, 1.0))))
+            out["light_deg"] = float(torch.rad2deg(torch.arccos((self.direction() @ truth.light).clamp(-1.0, 1.0))))
+            if self.roughness_raw.requires_grad:
+                out["roughness"] = abs(float(self.roughness()) - truth.roughness)
         return out
 
 
 def _relative_error(errors: dict, start: dict) -> float:
-    ratios = [errors[k] / start[k] for k in ("vertex", "albedo", "light_deg") if k in errors and start.get(k, 0.0) > 0]
+    ratios = [errors[k] / start[k] for k in ("vertex", "albedo", "light_deg", "roughness") if k in errors and start.get(k, 0.0) > 0]
     return float(sum(ratios) / len(ratios)) if ratios else 0.0
 
 
@@ -234,7 +253,7 @@ def _loss(clip: _Clip, params: _Params, model: str, settings, spp: int, seed: in
     from ponymitsuba.losses import image_loss
 
     image = clip.render(model, resolution, spp, seed, params.rotations, params.root_rotation, params.root_translation, params.albedo(),
-                        params.direction(), silhouette_samples)
+                        params.direction(), params.roughness(), silhouette_samples)
     target = clip.truth.images[model]
     return image_loss(image[..., :3].permute(0, 3, 1, 2), target[..., :3].permute(0, 3, 1, 2), image[..., 3], target[..., 3], settings).mean()
 
@@ -325,7 +344,7 @@ def run(cfg: ShadingBenchConfig, progress=None) -> dict:
 
 _COLUMNS = [("model", "model", "{}"), ("kind", "loss", "{}"), ("space", "space", "{}"), ("vertex", "vertex err", "{:.4f}"),
             ("root_deg", "root deg", "{:.2f}"), ("bones_deg", "bones deg", "{:.2f}"), ("albedo", "albedo", "{:.4f}"),
-            ("light_deg", "light deg", "{:.1f}"), ("relative_error", "rel. err", "{:.3f}"), ("converged", "conv.", "{}"),
+            ("light_deg", "light deg", "{:.1f}"), ("roughness", "rough.", "{:.3f}"), ("relative_error", "rel. err", "{:.3f}"), ("converged", "conv.", "{}"),
             ("steps_to_converge", "steps", "{:.1f}"), ("seconds_to_converge", "s to conv.", "{:.1f}"), ("seconds_per_step", "s/step", "{:.2f}"),
             ("grad_noise", "grad noise", "{:.3f}"), ("grad_bias", "grad bias", "{:.3f}"), ("grad_cosine", "cos ref", "{:.3f}")]
 
@@ -378,11 +397,11 @@ def _write_plots(report: dict, out: Path) -> list[str]:
 
     figure, ax = plt.subplots(figsize=(6, 4.5))
     for row in rows:
-        marker = "o" if row["model"] == "shading" else "s"
+        marker = {"shading": "o", "pbr": "s"}.get(row["model"], "^")
         ax.scatter(row["grad_noise"], row["grad_bias"], marker=marker, color="tab:blue" if row["space"] == "linear" else "tab:orange")
         ax.annotate(f"{row['kind']}", (row["grad_noise"], row["grad_bias"]), fontsize=6)
     ax.set(xlabel="gradient noise (std / |mean|)", ylabel="gradient bias (|mean - ref| / |ref|)",
-           title="gradients at the start (o shading, s pbr; orange sRGB)", xscale="log", yscale="log")
+           title="gradients at the start (o shading, s pbr, ^ principled; orange sRGB)", xscale="log", yscale="log")
     figure.tight_layout()
     figure.savefig(out / "noise_bias.png", dpi=110)
     written.append("noise_bias.png")
@@ -410,7 +429,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = ShadingBenchConfig()
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     parser.add_argument("--out", default="out/bench-shading", help="folder of the JSON, Markdown and plots (default out/bench-shading)")
-    parser.add_argument("--models", default=",".join(defaults.models), help="light models, comma-separated (default shading,pbr)")
+    parser.add_argument("--models", default=",".join(defaults.models), help="light models, comma-separated: shading, pbr, principled "
+                        "(default shading,pbr)")
     parser.add_argument("--kinds", default=",".join(defaults.kinds), help="image losses, comma-separated (default all six)")
     parser.add_argument("--spaces", default=",".join(defaults.spaces), help="colour spaces, comma-separated (default linear,srgb)")
     for name in ("region", "frames", "resolution", "steps", "starts", "seeds", "spp", "target_spp", "ref_spp", "lr", "seed"):
