@@ -46,7 +46,7 @@ LIGHT_MODELS = ("shading", "pbr", "principled")
 
 @dataclass
 class ShadingBenchConfig:
-    """Size of the shading benchmark (the defaults run in about 20 minutes on 2 shared cores)."""
+    """Size of the shading benchmark (the defaults took 34 minutes on the 2-core machine beside other jobs)."""
 
     models: tuple[str, ...] = ("shading", "pbr")
     """Light models the clip is rendered and fitted with: "shading" (Lambertian + ambient), "pbr" (path traced,
