@@ -177,7 +177,8 @@ def _fit_mesh(doc: dict, poses: Path) -> SkinnedMesh:
     if not isinstance(mesh, str):
         raise InputError("the fit names no mesh ('mesh')", poses)
     known = {f.name for f in fields(FitConfig)}
-    cfg = FitConfig(**{k: v for k, v in (doc.get("config") or {}).items() if k in known})
+    # (the fit's render options, a nested "pbr" group, do not choose the instance: left at their defaults)
+    cfg = FitConfig(**{k: v for k, v in (doc.get("config") or {}).items() if k in known and k != "pbr"})
     instance, _ = prepare_fit_instance(mesh, cfg)
     try:
         scale = np.asarray(clip.get("scale", [1.0, 1.0, 1.0]), dtype=np.float64).reshape(3)

@@ -5,9 +5,12 @@ points to."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ponymitsuba.errors import InputError
+from ponymitsuba.scenes.pbr import PbrOptions
+
+SHADINGS = ("shading", "pbr")
 
 
 @dataclass
@@ -101,6 +104,17 @@ class FitConfig:
     """Pixels of the RGB loss: "mask" (where both the target and the render (coverage > 0.5), each eroded by a
     pixel, are solid: `losses.solid_overlap`; mean over those pixels) or "full" (the whole crop, render and target
     over black)."""
+    shading: str = "shading"
+    """Render mode of the colour renders (the stages with an RGB loss and their searches): "shading"
+    (Mitsuba's closed-form Lambertian model, batched; today's default) or "pbr" (physically based:
+    shadows, sky or environment map, the BSDF of `pbr`, frame by frame through the projective
+    integrators, docs/rendering.md). Either way the light's direction, ambient (the sky's radiance
+    under pbr) and diffuse (the sun's intensity) and the albedo are fitted; under pbr with the
+    principled BSDF its roughness too, from `pbr.roughness`. The mask-only renders (headings) are
+    the same in both."""
+    pbr: PbrOptions = field(default_factory=PbrOptions)
+    """Options of the "pbr" shading (`scenes.pbr.PbrOptions`: integrator, bsdf, roughness, envmap, ...),
+    e.g. `--set shading=pbr --set pbr.bsdf=principled`; unused under "shading"."""
     smooth_weight: float = 1.0
     """Temporal smoothness of the root pose and of the articulation velocities."""
     max_angle_deg: float = 90.0
@@ -139,7 +153,18 @@ class FitConfig:
             raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
         if not 0.0 < self.max_angle_deg < 180.0:
             raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
+        if self.shading not in SHADINGS:
+            raise InputError(f"fit: shading must be one of {SHADINGS}, got {self.shading!r}")
+        if self.shading == "pbr":
+            self.pbr.validate()
+            if not 0.0 <= self.pbr.roughness <= 1.0:
+                raise InputError(f"fit: pbr.roughness must be in [0, 1], got {self.pbr.roughness}")
         self.image_loss_settings()
+
+    @property
+    def fits_roughness(self) -> bool:
+        """Whether the principled BSDF's roughness is a fitted parameter (shading "pbr", bsdf "principled")."""
+        return self.shading == "pbr" and self.pbr.bsdf == "principled"
 
     def image_loss_settings(self):
         """The RGB loss's `losses.ImageLossSettings` (raises `InputError` naming an unknown kind, space or region)."""

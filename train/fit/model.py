@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -10,9 +12,10 @@ from ponymitsuba.train.fit.context import Targets
 
 class ClipModel(torch.nn.Module):
     """Every parameter of one clip's fit: per frame the root pose and the bone rotations (raw,
-    through the constraint map); per clip the rig refinement, the proportions, light and albedo."""
+    through the constraint map); per clip the rig refinement, the proportions, light and albedo,
+    and (`roughness` given: the "pbr" fit with the principled BSDF) the BSDF's roughness."""
 
-    def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0):
+    def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0, roughness: float | None = None):
         from ponymitsuba.rig.refine import RigRefinement
 
         super().__init__()
@@ -27,6 +30,10 @@ class ClipModel(torch.nn.Module):
         self.light_direction = torch.nn.Parameter(torch.tensor([0.3, 0.8, 0.5]))  # towards the light, world
         self.light_raw = torch.nn.Parameter(torch.tensor([0.0, 0.0]))  # ambient, diffuse before their range maps
         self.albedo_raw = torch.nn.Parameter(torch.zeros(3))
+        self.roughness_raw = None  # logit of the principled roughness, when it is fitted
+        if roughness is not None:
+            r = min(max(float(roughness), 0.02), 0.98)
+            self.roughness_raw = torch.nn.Parameter(torch.tensor(math.log(r / (1.0 - r))))
 
     def to_angles(self, raw: torch.Tensor) -> torch.Tensor:
         """Raw articulation [..., 20, 3] -> Euler angles through the constraint map (this fit's range)."""
@@ -49,6 +56,14 @@ class ClipModel(torch.nn.Module):
         ambient = torch.sigmoid(self.light_raw[0])  # [0, 1], SPEC section 5
         diffuse = 0.5 + 0.5 * torch.sigmoid(self.light_raw[1])  # [0.5, 1]
         return Lights(direction=self.light_direction, ambient=ambient, diffuse=diffuse)
+
+    def material(self):
+        """The "pbr" mode's `PbrMaterial` (the fitted roughness), or None where no roughness is fitted."""
+        if self.roughness_raw is None:
+            return None
+        from ponymitsuba.render import PbrMaterial
+
+        return PbrMaterial(roughness=torch.sigmoid(self.roughness_raw))
 
     def albedo(self) -> torch.Tensor:
         return torch.sigmoid(self.albedo_raw)

@@ -14,10 +14,17 @@ from ponymitsuba.train.fit.model import ClipModel
 
 def render_clip(ctx: FitContext, model: ClipModel, vertices: torch.Tensor, resolution: int, shade: bool, seed: int, spp: int = 4) -> torch.Tensor:
     """Renders [N, R, R, 4] (colour premultiplied, alpha) of posed vertices [N, V, 3] in the crop camera,
-    with the model's light and albedo ("shading") or the mask alone."""
+    with the model's light and albedo (mode `cfg.shading`: "shading" or "pbr", the latter with the
+    model's material) or the mask alone."""
     from ponymitsuba.render import RenderSettings, render
 
-    settings = RenderSettings(mode="shading" if shade else "mask", width=resolution, height=resolution, fov_deg=ctx.fov, seed=seed, spp=spp)
+    cfg = ctx.cfg
+    mode = cfg.shading if shade else "mask"
+    if mode == "pbr":
+        settings = RenderSettings(mode=mode, width=resolution, height=resolution, fov_deg=ctx.fov, seed=seed, spp=spp, pbr=cfg.pbr)
+        return render(vertices, ctx.faces, ctx.w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(),
+                      settings=settings, material=model.material())
+    settings = RenderSettings(mode=mode, width=resolution, height=resolution, fov_deg=ctx.fov, seed=seed, spp=spp)
     return render(vertices, ctx.faces, ctx.w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(), settings=settings)
 
 

@@ -93,6 +93,8 @@ def write_outputs(out: Path, data, ctx: FitContext, sequence, indices, frames, m
         "skinning_temperature": temperature,
         "rest_joints": joints,  # the fitted rig's joints (rest units, after refinement and the tail-pivot search)
     }
+    if model.roughness_raw is not None:  # shading "pbr" with the principled BSDF
+        clip["roughness"] = float(torch.sigmoid(model.roughness_raw.detach()))
     write_text_atomic(out / "poses.json", json.dumps({"config": asdict(cfg), "mesh": instance.input_mesh.name, "clip": clip, "frames": records}, indent=1))
     write_mp4(out / "overlays.mp4", pictures, fps=cfg.video_fps)
     ious = [mask_iou(image[t, ..., 3].numpy(), ctx.fine.masks[t].numpy()) for t in range(len(indices))]

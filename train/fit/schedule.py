@@ -90,7 +90,8 @@ def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig
         groups.append({"params": [model.articulation], "lr": lr * cfg.articulation_lr_scale})
         groups.append({"params": [p for p in (model.log_scale, *model.rig.parameters()) if p.requires_grad]})
     if shade:
-        groups.append({"params": [model.light_direction, model.light_raw, model.albedo_raw]})
+        groups.append({"params": [model.light_direction, model.light_raw, model.albedo_raw]
+                       + ([model.roughness_raw] if model.roughness_raw is not None else [])})
     return [{"lr": lr, **g} for g in groups if g["params"]]
 
 
@@ -117,7 +118,8 @@ class _Run:
         self.clock = PhaseClock(self.log["seconds"])
 
     def new_model(self, root_rotation: torch.Tensor, root_translation: torch.Tensor) -> ClipModel:
-        model = ClipModel(self.ctx.instance, self.ctx.frames, self.cfg.refine_rig, self.ctx.proportions, self.cfg.max_angle_deg)
+        model = ClipModel(self.ctx.instance, self.ctx.frames, self.cfg.refine_rig, self.ctx.proportions, self.cfg.max_angle_deg,
+                          roughness=self.cfg.pbr.roughness if self.cfg.fits_roughness else None)
         with torch.no_grad():
             model.root_rotation.copy_(root_rotation)
             model.root_translation.copy_(root_translation)
