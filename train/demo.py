@@ -78,7 +78,10 @@ class DemoPreset:
 
 
 DEMO_PRESETS = {
-    "quick": DemoPreset(),
+    # The fit's default schedule is 1,080 steps for 4 frames (29 min beside other jobs): quick keeps its 8 headings
+    # and cuts the candidates and finalists to 500 steps.
+    "quick": DemoPreset(fit_set=("candidates=1", "coarse_candidates=2", "finish_finalists=false", "library_motions=1",
+                                 "fine_steps=100")),
     "full": DemoPreset(clips=48, heldout=8, stage1_steps=1000, stage2_steps=600, fit_frames=10, fit_resolution=128,
                        motions=8, chain_frames=100, video_resolution=256, spp=16, eval_samples=64),
 }
