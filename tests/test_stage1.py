@@ -254,3 +254,25 @@ def test_quick_preset_under_torchrun_two_ranks_agree(data_dir, tmp_path):
     assert [r["rank"] for r in ranks] == [0, 1] and ranks[0]["pid"] != ranks[1]["pid"]
     assert ranks[0]["checksum"] == ranks[1]["checksum"]
     assert [json.loads(line)["step"] for line in (run / "losses.jsonl").read_text().splitlines()] == [0, 1]
+
+
+def test_pbr_mode_trains_the_predicted_light_through_the_rgb_loss(data_dir):
+    # render.mode "pbr" (`--set render.mode=pbr`): one step through the physically based mode
+    cfg = small_config(mask=0.0, mask_inv_dt=0.0, mask_dt=0.0, articulation_smooth=0.0, articulation_reg=0.0, deformation_reg=0.0, hypothesis_score=0.0, proxy=0.0)
+    cfg.render.mode = "pbr"
+    cfg.render.pbr = dataclasses.replace(cfg.render.pbr, integrator="direct_projective")
+    task = Stage1Task(cfg)
+    torch.manual_seed(0)
+    model = task.build_model()
+    train, _ = task.build_datasets(data_dir)
+    out = task.step(model, batch_of(train[0]), step=0, render_seed=3, want_images=False)
+    assert out.scalars["loss_rgb"] > 0
+    out.loss.backward()
+    light = [p.grad for p in model.light.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in light) and sum(float(g.abs().sum()) for g in light) > 0
+    cfg.render.mode = "phong"
+    with pytest.raises(InputError, match="render.mode"):
+        Stage1Task(cfg)
+    cfg.render.mode, cfg.render.pbr = "pbr", dataclasses.replace(cfg.render.pbr, bsdf="glass")
+    with pytest.raises(InputError, match="bsdf"):
+        Stage1Task(cfg)

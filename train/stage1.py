@@ -59,6 +59,7 @@ from ponymitsuba.model.encoder import EncoderConfig, srgb_encode
 from ponymitsuba.model.heads import AlbedoConfig, ViewpointConfig
 from ponymitsuba.model.per_frame import PerFrameModel, PerFrameModelConfig
 from ponymitsuba.model.refine import SilhouetteRefineConfig
+from ponymitsuba.scenes.pbr import PbrOptions
 from ponymitsuba.train.task import (
     ExperimentConfig,
     StepOutput,
@@ -117,7 +118,14 @@ class Stage1RenderConfig:
     """How Mitsuba renders the training frames."""
 
     mode: str = "shading"
-    """"shading" (mask + Lambertian colour: trains light and albedo) or "mask" (no RGB loss)."""
+    """"shading" (mask + Lambertian colour: trains light and albedo), "pbr" (physically based: shadows,
+    sky, the BSDF of `pbr`, frame by frame through Mitsuba's projective integrators; trains the
+    predicted light (direction, ambient as the sky's radiance, diffuse as the sun's intensity) and
+    albedo; many times slower a step, docs/rendering.md) or "mask" (no RGB loss)."""
+
+    pbr: PbrOptions = field(default_factory=PbrOptions)
+    """Options of the "pbr" mode (`scenes.pbr.PbrOptions`), e.g. `--set render.pbr.integrator=direct_projective`;
+    unused in the other modes. The BSDF's parameters are the options' (not learnt in stage 1)."""
 
     spp: int = 4
     """Samples per pixel of the primal image."""
@@ -335,8 +343,10 @@ class Stage1Task(TrainTask):
             torch.set_num_threads(int(config.torch_threads))
         if config.hypotheses.mode not in ("sample", "all", "proxy"):
             raise InputError(f"hypotheses.mode must be 'sample', 'all' or 'proxy', got {config.hypotheses.mode!r}")
-        if config.render.mode not in ("shading", "mask"):
-            raise InputError(f"render.mode must be 'shading' or 'mask' for training, got {config.render.mode!r}")
+        if config.render.mode not in ("shading", "pbr", "mask"):
+            raise InputError(f"render.mode must be 'shading', 'pbr' or 'mask' for training, got {config.render.mode!r}")
+        if config.render.mode == "pbr":
+            config.render.pbr.validate()
         if config.hypotheses.render_clips is not None and (config.hypotheses.mode != "proxy" or config.hypotheses.render_clips < 1):
             raise InputError("hypotheses.render_clips needs hypotheses.mode 'proxy' and a value >= 1 (the other modes render every clip)")
         if config.hypotheses.score_target not in ("classify", "regress"):
@@ -382,8 +392,10 @@ class Stage1Task(TrainTask):
         from ponymitsuba.render import RenderSettings
 
         r, res = self.config.render, self.config.data.resolution
-        return RenderSettings(width=res, height=res, mode=mode or r.mode, spp=r.spp, spp_grad=r.spp_grad,
-                              silhouette_samples=r.silhouette_samples, seed=int(seed))
+        mode = mode or r.mode
+        extra = {"pbr": r.pbr} if mode == "pbr" else {}  # (the other modes' settings as before)
+        return RenderSettings(width=res, height=res, mode=mode, spp=r.spp, spp_grad=r.spp_grad,
+                              silhouette_samples=r.silhouette_samples, seed=int(seed), **extra)
 
     def _probabilities(self, predicted_loss: torch.Tensor, step: int) -> torch.Tensor:
         """[F, H] hypothesis probabilities (detached): softmax(-predicted / T), blended from uniform early on."""
@@ -448,7 +460,7 @@ class Stage1Task(TrainTask):
         }
         if cfg.mask_dt > 0:
             terms["mask_dt"] = L.mask_dt(pred_mask, exterior_dt)
-        if self.config.render.mode == "shading" and cfg.rgb > 0:
+        if self.config.render.mode in ("shading", "pbr") and cfg.rgb > 0:
             pred_rgb = rendered[..., :3].permute(0, 3, 1, 2)  # premultiplied; ~straight on the eroded intersection
             terms["rgb"] = L.image_loss(pred_rgb, images, pred_mask, masks, cfg.image_loss_settings())
         return terms
