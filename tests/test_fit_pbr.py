@@ -52,6 +52,7 @@ def test_the_light_and_the_roughness_get_gradients_through_pbr():
         assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0, name
 
 
+@pytest.mark.slow  # 45 s on a quiet 2-core machine; the gradient test above keeps pbr fitting in the default run
 def test_a_tiny_fit_through_pbr_runs_to_the_end(tmp_path):
     from ponymitsuba.dataset.video import VideoConfig, run_video
 
