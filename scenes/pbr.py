@@ -47,39 +47,33 @@ BSDFS = ("diffuse", "principled")
 
 @dataclass(frozen=True)
 class PbrOptions:
-    """Physically based rendering settings.
-
-    Attributes:
-        integrator: "prb_projective" (path traced, interreflections) or
-            "direct_projective" (direct light with shadows).
-        max_depth: path length for prb_projective (2 = direct light only).
-        bsdf: "diffuse" or "principled" (base colour = the albedo).
-        roughness: principled roughness (`PbrMaterial.roughness` overrides it per frame).
-        metallic: principled metallic (`PbrMaterial.metallic` overrides it).
-        specular: principled specular (`PbrMaterial.specular` overrides it).
-        envmap: path of an EXR/HDR environment map (lat-long, world +y up),
-            or None for a uniform sky of radiance `Lights.ambient` /
-            `PbrLight.env_intensity` (unless `envmap_resolution` is set).
-        envmap_scale: multiplier of the environment map.
-        envmap_resolution: (height, width) of an environment map of texels
-            1 when `envmap` is None, for `PbrLight.env_texels` (light estimation).
-        sun: add the directional light of `Lights` (direction, diffuse) / `PbrLight`.
-        sppi: Mitsuba's indirect-visibility samples (shadow and reflected
-            silhouettes); 0 (default) leaves cast shadows' edges undifferentiated
-            and costs nothing, > 0 runs Mitsuba's guiding pass every backward pass.
-    """
+    """Physically based rendering settings."""
 
     integrator: str = "prb_projective"
+    """"prb_projective" (path traced, interreflections) or "direct_projective" (direct light with shadows)."""
     max_depth: int = 3
+    """Path length for prb_projective (2 = direct light only)."""
     bsdf: str = "diffuse"
+    """"diffuse" or "principled" (base colour = the albedo)."""
     roughness: float = 0.6
+    """Principled roughness (`PbrMaterial.roughness` overrides it per frame)."""
     metallic: float = 0.0
+    """Principled metallic (`PbrMaterial.metallic` overrides it)."""
     specular: float = 0.5
+    """Principled specular (`PbrMaterial.specular` overrides it)."""
     envmap: str | None = None
+    """Path of an EXR/HDR environment map (lat-long, world +y up), or None for a uniform sky of radiance
+    `Lights.ambient` / `PbrLight.env_intensity` (unless `envmap_resolution` is set)."""
     envmap_scale: float = 1.0
+    """Multiplier of the environment map."""
     envmap_resolution: tuple[int, int] | None = None
+    """(height, width) of an environment map of texels 1 when `envmap` is None, for `PbrLight.env_texels`
+    (light estimation)."""
     sun: bool = True
+    """Add the directional light of `Lights` (direction, diffuse) / `PbrLight`."""
     sppi: int = 0
+    """Mitsuba's indirect-visibility samples (shadow and reflected silhouettes); 0 (default) leaves cast shadows'
+    edges undifferentiated and costs nothing, > 0 runs Mitsuba's guiding pass every backward pass."""
 
     def __post_init__(self) -> None:
         if self.envmap_resolution is not None:  # a list from a config file: hashable for the scene cache
