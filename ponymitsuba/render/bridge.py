@@ -201,6 +201,21 @@ def release_scenes(keep_frames: int | None = None) -> int:
     return freed
 
 
+def renderer_backward(ctx, grad_images: torch.Tensor):
+    """The backend's backward pass of an autograd render function's saved `ctx` -> (FrameGrads, a function
+    numpy array -> tensor of the inputs' dtype and device, None passing through)."""
+    grad_np = grad_images.detach().cpu().numpy().astype(np.float32)
+    if not np.isfinite(grad_np).all():
+        raise FloatingPointError("the loss gradient reaching the renderer holds NaN or Inf; check the loss")
+    grads = ctx.backend.backward(ctx.arrays, ctx.state, grad_np, ctx.seed, ctx.settings.spp_grad)
+    _warn_if_nonfinite(grads)
+
+    def back(array):
+        return None if array is None else torch.from_numpy(array).to(device=ctx.device, dtype=ctx.dtype)
+
+    return grads, back
+
+
 def _warn_if_nonfinite(grads) -> None:
     """Warn, naming the frames, when Mitsuba hands back NaN or Inf gradients.
 
@@ -250,15 +265,7 @@ class _MitsubaRender(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_images):
-        grad_np = grad_images.detach().cpu().numpy().astype(np.float32)
-        if not np.isfinite(grad_np).all():
-            raise FloatingPointError("the loss gradient reaching the renderer holds NaN or Inf; check the loss")
-        grads = ctx.backend.backward(ctx.arrays, ctx.state, grad_np, ctx.seed, ctx.settings.spp_grad)
-        _warn_if_nonfinite(grads)
-
-        def back(array):
-            return None if array is None else torch.from_numpy(array).to(device=ctx.device, dtype=ctx.dtype)
-
+        grads, back = renderer_backward(ctx, grad_images)
         return back(grads.vertices), back(grads.light_direction), back(grads.ambient), back(grads.diffuse), back(grads.albedo), None, None, None
 
 

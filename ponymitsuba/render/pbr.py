@@ -219,16 +219,8 @@ class PbrRender(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_images):
-        from ponymitsuba.render.bridge import _warn_if_nonfinite
+        from ponymitsuba.render.bridge import renderer_backward
 
-        grad_np = grad_images.detach().cpu().numpy().astype(np.float32)
-        if not np.isfinite(grad_np).all():
-            raise FloatingPointError("the loss gradient reaching the renderer holds NaN or Inf; check the loss")
-        grads = ctx.backend.backward(ctx.arrays, ctx.state, grad_np, ctx.seed, ctx.settings.spp_grad)
-        _warn_if_nonfinite(grads)
-
-        def back(array):
-            return None if array is None else torch.from_numpy(array).to(device=ctx.device, dtype=ctx.dtype)
-
+        grads, back = renderer_backward(ctx, grad_images)
         pbr = grads.pbr or {}
         return (back(grads.vertices) if ctx.arrays.vertex_grad else None, back(grads.albedo), None, None, None, None, *(back(pbr.get(name)) for name in ctx.names))
