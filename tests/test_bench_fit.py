@@ -48,3 +48,30 @@ def test_the_clips_are_not_the_readme_clip_and_cover_every_gait():
     assert len({c.name for c in bench_fit.CLIPS}) == len(bench_fit.CLIPS)
     with pytest.raises(InputError, match="unknown clip"):
         bench_fit.run(bench_fit.FitBenchConfig(clips=("nope",)), "unused")
+
+
+def test_bench_fit_resumes_finished_clips(tmp_path, monkeypatch):
+    """A second run reuses a finished fit made from the same settings, refits on another fit config, and --overwrite refits."""
+    import ponymitsuba.train.fit as fit_package
+
+    calls = []
+    real_fit_clip = fit_package.fit_clip
+
+    def counting_fit_clip(*args, **kwargs):
+        calls.append(args[2])
+        return real_fit_clip(*args, **kwargs)
+
+    monkeypatch.setattr(fit_package, "fit_clip", counting_fit_clip)
+    cfg = bench_fit.FitBenchConfig(clips=("walk",), frames=2, resolution=64, spp=2, fit_set=TINY_FIT, cache=str(tmp_path / "cache"))
+    first = bench_fit.run(cfg, tmp_path / "out")
+    assert len(calls) == 1 and first["rows"][0]["reused"] is False
+    assert json.loads((tmp_path / "out" / "fit_bench.json").read_text())["rows"][0]["clip"] == "walk"  # written as each clip ends
+    again = bench_fit.run(cfg, tmp_path / "out")
+    assert len(calls) == 1 and again["rows"][0]["reused"] is True
+    assert again["rows"][0]["mask_iou"] == first["rows"][0]["mask_iou"]
+    other = bench_fit.FitBenchConfig(**{**cfg.__dict__, "fit_set": TINY_FIT + ("fine_steps=2",)})
+    assert bench_fit.run(other, tmp_path / "out")["rows"][0]["reused"] is False and len(calls) == 2
+    (tmp_path / "out" / "fits" / "walk" / "metrics.json").unlink()  # a fit killed before its last file: not finished
+    assert bench_fit.run(other, tmp_path / "out")["rows"][0]["reused"] is False and len(calls) == 3
+    bench_fit.run(bench_fit.FitBenchConfig(**{**other.__dict__, "overwrite": True}), tmp_path / "out")
+    assert len(calls) == 4

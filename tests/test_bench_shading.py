@@ -30,3 +30,23 @@ def test_bench_shading_rejects_unknown_names():
         ShadingBenchConfig(models=("phong",)).validate()
     with pytest.raises(InputError, match="kinds"):
         ShadingBenchConfig(kinds=("huber",)).validate()
+
+
+def test_differences_are_paired_by_start():
+    from ponymitsuba.bench.shading import differences
+
+    rows = [{"model": "shading", "kind": "l1", "space": "linear", "vertex_per_start": [0.20, 0.30, 0.25]},
+            {"model": "shading", "kind": "ssim", "space": "linear", "vertex_per_start": [0.10, 0.21, 0.14]},
+            {"model": "shading", "kind": "l2", "space": "linear", "vertex_per_start": [0.25, 0.28, 0.27]},
+            {"model": "pbr", "kind": "ssim", "space": "linear", "vertex_per_start": [0.1, 0.1, 0.1]}]  # no L1 row under pbr: no comparison
+    by_kind = {d["kind"]: d for d in differences(rows)}
+    assert set(by_kind) == {"ssim", "l2"}
+    # ssim - l1 per start: -0.10, -0.09, -0.11: mean -0.10, sample std 0.01, standard error 0.01 / sqrt(3)
+    assert by_kind["ssim"]["difference"] == pytest.approx(-0.10)
+    assert by_kind["ssim"]["standard_error"] == pytest.approx(0.01 / 3 ** 0.5)
+    assert by_kind["ssim"]["beyond_noise"] is True
+    # l2 - l1: +0.05, -0.02, +0.02: mean 0.0167, std 0.0351, s.e. 0.0203: within the noise
+    assert by_kind["l2"]["difference"] == pytest.approx(0.05 / 3)
+    assert by_kind["l2"]["beyond_noise"] is False
+    one_start = [dict(r, vertex_per_start=r["vertex_per_start"][:1]) for r in rows[:2]]
+    assert differences(one_start)[0]["standard_error"] is None and differences(one_start)[0]["beyond_noise"] is None

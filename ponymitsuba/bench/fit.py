@@ -84,6 +84,9 @@ class FitBenchConfig:
     """`FitConfig` overrides KEY=VALUE for every fit, as `fit --set` (the rest: its defaults)."""
     cache: str | None = None
     """Folder of the rendered clips (None: <out>/clips)."""
+    overwrite: bool = False
+    """Fit every clip again; by default a clip whose fit under <out>/fits/ finished with the same clip, sizes and
+    `FitConfig` is reused, so an interrupted benchmark resumes at the clip it was fitting."""
 
 
 def _clip(name: str) -> BenchClip:
@@ -157,6 +160,7 @@ def summarise(rows: list[dict]) -> dict:
 def run(cfg: FitBenchConfig, out: str | Path, progress=None, show_progress: bool = False) -> dict:
     """Render (or reuse) and fit every clip of `cfg`; returns the report (rows and summary)."""
     from ponymitsuba.config import apply_overrides
+    from ponymitsuba.io.atomic import write_text_atomic
     from ponymitsuba.train.fit import FitConfig, fit_clip
 
     out = Path(out)
@@ -167,15 +171,39 @@ def run(cfg: FitBenchConfig, out: str | Path, progress=None, show_progress: bool
     fit_cfg = apply_overrides(FitConfig(), cfg.fit_set)
     fit_cfg.validate()
     started, rows = time.perf_counter(), []
+
+    def report() -> dict:
+        return {"config": asdict(cfg), "fit_config": asdict(fit_cfg), "rows": rows, "summary": summarise(rows), "seconds": time.perf_counter() - started}
+
     for clip in clips:
         clip_dir, mesh = render_bench_clip(clip, cfg, cache)
         fit_dir = out / "fits" / clip.name
-        fit_clip(clip_dir, mesh, fit_dir, fit_cfg, show_progress=show_progress)
-        row = {"clip": clip.name, **asdict(clip), **clip_scores(fit_dir, clip_dir)}
-        rows.append(row)
+        marker = json.loads(json.dumps({"clip": asdict(clip), "frames": cfg.frames, "resolution": cfg.resolution, "spp": cfg.spp,
+                                        "fit_config": asdict(fit_cfg)}))  # as it reads back (tuples as lists)
+        reused = not cfg.overwrite and _finished_fit(fit_dir) == marker
+        if not reused:
+            (fit_dir / BENCH_MARKER).unlink(missing_ok=True)
+            fit_clip(clip_dir, mesh, fit_dir, fit_cfg, show_progress=show_progress)
+            write_text_atomic(fit_dir / BENCH_MARKER, json.dumps(marker, indent=1))
+        rows.append({"clip": clip.name, **asdict(clip), **clip_scores(fit_dir, clip_dir), "reused": reused})
+        write_outputs(report(), out)  # the table so far: a killed run keeps every finished clip's row
         if progress is not None:
-            progress(row)
-    return {"config": asdict(cfg), "fit_config": asdict(fit_cfg), "rows": rows, "summary": summarise(rows), "seconds": time.perf_counter() - started}
+            progress(rows[-1])
+    return report()
+
+
+BENCH_MARKER = "bench_fit.json"
+"""Written into a clip's fit folder once its fit has finished: what it was fitted from (the resume check)."""
+
+
+def _finished_fit(fit_dir: Path) -> dict | None:
+    """The marker of a finished benchmark fit in `fit_dir` (None: none, or unreadable, or its metrics are missing)."""
+    try:
+        if not (fit_dir / "metrics.json").is_file():
+            return None
+        return json.loads((fit_dir / BENCH_MARKER).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _cell(value) -> str:
@@ -214,16 +242,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spp", type=int, default=defaults.spp, help=f"samples per pixel of the clips (default {defaults.spp})")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a FitConfig field for every fit (repeatable; VALUE is JSON, else a string)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--overwrite", action="store_true", help="fit every clip again (default: reuse the finished fits under OUT/fits/ "
+                        "made from the same clip, sizes and fit config, so an interrupted run resumes)")
 
 
 def main(args: argparse.Namespace) -> int:
     cfg = FitBenchConfig(clips=tuple(filter(None, args.clips.split(","))), frames=args.frames, resolution=args.resolution, spp=args.spp,
-                         fit_set=tuple(args.set), cache=args.cache)
+                         fit_set=tuple(args.set), cache=args.cache, overwrite=args.overwrite)
 
     def progress(row):
         if not args.json:
             print(f"  {row['clip']}: mask IoU {row['mask_iou']:.3f}, PCK visible {_cell(row.get('pck_visible'))}, "
-                  f"leg swaps {_cell(row.get('leg_swap_rate'))} ({row['seconds']:.0f} s)", file=sys.stderr)
+                  f"leg swaps {_cell(row.get('leg_swap_rate'))} ({row['seconds']:.0f} s{', reused' if row['reused'] else ''})", file=sys.stderr)
 
     report = run(cfg, args.out, progress, show_progress=not (args.quiet or args.json))
     print_report(report, args.json, markdown_table(report), write_outputs(report, args.out), args.out)

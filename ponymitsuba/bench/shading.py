@@ -46,7 +46,7 @@ LIGHT_MODELS = ("shading", "pbr", "principled")
 
 @dataclass
 class ShadingBenchConfig:
-    """Size of the shading benchmark (the defaults took 34 minutes on the 2-core machine beside other jobs)."""
+    """Size of the shading benchmark (the defaults are sized for under 30 minutes on 2 cores; docs/experiments has the run)."""
 
     models: tuple[str, ...] = ("shading", "pbr")
     """Light models the clip is rendered and fitted with: "shading" (Lambertian + ambient), "pbr" (path traced,
@@ -57,15 +57,18 @@ class ShadingBenchConfig:
     """Colour spaces of the losses."""
     region: str = "full"
     """Pixels of the loss ("full" or "mask", `losses.ImageLossSettings.region`)."""
-    frames: int = 2
-    """Frames of the clip (gallop phases evenly spaced over its cycle)."""
+    frames: int = 1
+    """Frames of the clip (gallop phases evenly spaced over its cycle). One by default, so that three starts per row fit
+    the 30-minute budget: a pbr frame costs the same alone as in a batch."""
     resolution: int = 64
     """Image side in pixels."""
     steps: int = 30
     """Adam steps of each fit."""
-    starts: int = 1
+    starts: int = 3
     """Perturbed starts fitted per combination (errors and times are their means; each frame of a start has its own
-    perturbation). One by default: a pbr fit of 30 steps takes about a minute here."""
+    perturbation; start k is the same perturbation and render seeds in every row, so rows are paired). Their spread is the
+    benchmark's run-to-run noise (`vertex_std`), and two rows differ beyond it when their paired difference exceeds twice
+    its standard error (the "Differences" table). At least 2 for a noise figure."""
     seeds: int = 4
     """Render seeds of the gradient noise and bias estimate."""
     spp: int = 4
@@ -330,6 +333,9 @@ def run(cfg: ShadingBenchConfig, progress=None) -> dict:
                 row["seconds_to_converge"] = sum(f["converged_seconds"] for f in done) / len(done) if done else None
                 row["seconds_per_step"] = sum(f["seconds"] for f in fits) / max(1, sum(int(cfg.steps) for _ in fits))
                 row["relative_error"] = sum(f["trace"][-1] for f in fits) / len(fits)
+                row["vertex_per_start"] = [f["errors"]["vertex"] for f in fits]
+                row["vertex_std"] = _std(row["vertex_per_start"])
+                row["relative_error_std"] = _std([f["trace"][-1] for f in fits])
                 row["trace"] = [sum(f["trace"][i] for f in fits) / len(fits) for i in range(len(fits[0]["trace"]))]
                 row.update(stats)
                 row["seconds"] = time.perf_counter() - combo_began
@@ -337,12 +343,50 @@ def run(cfg: ShadingBenchConfig, progress=None) -> dict:
                 if progress:
                     progress(row)
     return {"config": dataclasses.asdict(cfg), "clip": {"animal": "builtin:0", "gait": "gallop", "frames": clip.frames, "faces": int(clip.faces.shape[0])},
-            "rows": rows, "seconds": time.perf_counter() - began}
+            "rows": rows, "differences": differences(rows), "seconds": time.perf_counter() - began}
+
+
+def _std(values: list[float]) -> float | None:
+    """Sample standard deviation (None below two values)."""
+    if len(values) < 2:
+        return None
+    mean = sum(values) / len(values)
+    return math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+
+
+def differences(rows: list[dict], reference: tuple[str, str] = ("l1", "linear")) -> list[dict]:
+    """Each row's final vertex error against the reference loss's row under the same light model, paired by start.
+
+    `difference` is the mean over the starts of (row - reference); `standard_error` the standard deviation of the per-start
+    differences / sqrt(starts) (None with one start); `beyond_noise` when |difference| > 2 standard errors.
+    """
+    out = []
+    for row in rows:
+        base = next((r for r in rows if r["model"] == row["model"] and (r["kind"], r["space"]) == reference), None)
+        if base is None or base is row:
+            continue
+        paired = [a - b for a, b in zip(row["vertex_per_start"], base["vertex_per_start"])]
+        mean = sum(paired) / len(paired)
+        spread = _std(paired)
+        error = None if spread is None else spread / math.sqrt(len(paired))
+        out.append({"model": row["model"], "kind": row["kind"], "space": row["space"], "reference": "/".join(reference), "difference": mean,
+                    "standard_error": error, "beyond_noise": None if error is None else abs(mean) > 2.0 * error})
+    return out
+
+
+def differences_table(report: dict) -> str:
+    lines = ["| model | loss | space | vertex err - L1 linear's | standard error | beyond 2 s.e. |", "|---|---|---|---|---|---|"]
+    for d in report.get("differences", []):
+        error = "-" if d["standard_error"] is None else f"{d['standard_error']:.4f}"
+        beyond = "-" if d["beyond_noise"] is None else ("yes" if d["beyond_noise"] else "no")
+        lines.append(f"| {d['model']} | {d['kind']} | {d['space']} | {d['difference']:+.4f} | {error} | {beyond} |")
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- outputs
 
 _COLUMNS = [("model", "model", "{}"), ("kind", "loss", "{}"), ("space", "space", "{}"), ("vertex", "vertex err", "{:.4f}"),
+            ("vertex_std", "± (starts)", "{:.4f}"),
             ("root_deg", "root deg", "{:.2f}"), ("bones_deg", "bones deg", "{:.2f}"), ("albedo", "albedo", "{:.4f}"),
             ("light_deg", "light deg", "{:.1f}"), ("roughness", "rough.", "{:.3f}"), ("relative_error", "rel. err", "{:.3f}"), ("converged", "conv.", "{}"),
             ("steps_to_converge", "steps", "{:.1f}"), ("seconds_to_converge", "s to conv.", "{:.1f}"), ("seconds_per_step", "s/step", "{:.2f}"),
@@ -421,7 +465,10 @@ def write_outputs(report: dict, out: str | Path) -> list[str]:
               f"{cfg['steps']} Adam steps (lr {cfg['lr']}) from {cfg['starts']} perturbed starts, spp {cfg['spp']}, loss region "
               f"{cfg['region']!r}; gradient noise and bias over {cfg['seeds']} seeds against spp {cfg['ref_spp']}. "
               f"Errors at the end, means over the starts; run time {report['seconds']:.0f} s.\n\n")
-    write_text_atomic(out / "shading_bench.md", header + markdown_table(report) + "\n")
+    noise = ("\n\n## Differences\n\nEach row's final vertex error minus the L1-linear row's under the same light model, paired by start "
+             "(the same perturbation and render seeds); the standard error is that of the per-start differences.\n\n" + differences_table(report)
+             if report.get("differences") else "")
+    write_text_atomic(out / "shading_bench.md", header + markdown_table(report) + noise + "\n")
     return ["shading_bench.json", "shading_bench.md"] + _write_plots(report, out)
 
 
@@ -455,6 +502,9 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(report))
     else:
         print(markdown_table(report))
+        if report["differences"]:
+            print()
+            print(differences_table(report))
         print(f"{report['seconds']:.0f} s; wrote {', '.join(written)} under {args.out}")
     return 0
 

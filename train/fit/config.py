@@ -52,6 +52,10 @@ class FitConfig:
     leg_swaps: bool = True
     """Halfway through and at the end of the coarse stage, try exchanging the left and right
     legs (front pair, back pair) per frame and keep what lowers the loss (see `mirrored_legs`)."""
+    leg_swap_smoothness: float = 0.0
+    """Weight of the squared change between frames of the legs' angles (radians) when the exchanges
+    are chosen, over the whole clip by dynamic programming (`smooth_choice`): a leg keeps its side
+    unless the image pays for the jump. 0: each frame chooses its own exchange."""
     propagate_reach: int = 3
     """Halfway through and at the end of the coarse stage, try in every frame each part's angles
     (the tail, each leg: all its bones and axes) from the frames up to this many away, and keep

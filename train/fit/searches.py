@@ -61,11 +61,15 @@ def swap_legs_where_better(ctx: FitContext, model: ClipModel, targets: Targets, 
 
     A leg pair exchanged this way casts nearly the same silhouette, so gradient descent never
     crosses from one to the other; the RGB term and perspective tell them apart. Returns the
-    chosen exchange per frame (an index into `LEG_SWAPS`)."""
+    chosen exchange per frame (an index into `LEG_SWAPS`); with `leg_swap_smoothness` the choice
+    is made over the clip, so that the legs' angles change little between frames."""
     raw = model.articulation.detach()
     variants = torch.stack([mirrored_legs(raw, swap) for swap in LEG_SWAPS])  # [S, T, 20, 3]
     frames = raw.shape[0]
-    choice = frame_costs(ctx, model, targets, seed, variants, chunk=len(LEG_SWAPS)).argmin(0)  # [T]
+    costs = frame_costs(ctx, model, targets, seed, variants, chunk=len(LEG_SWAPS))  # [S, T]
+    legs = [bone for leg in range(len(LEG_NAMES)) for bone in leg_bones(leg)]
+    leg_angles = model.to_angles(variants)[:, :, legs].flatten(2)  # [S, T, 12 * 3]
+    choice = smooth_choice(costs, leg_angles, ctx.cfg.leg_swap_smoothness)  # [T]
     model.articulation.copy_(variants[choice, torch.arange(frames)])
     return choice.tolist()
 
