@@ -50,3 +50,17 @@ def test_differences_are_paired_by_start():
     assert by_kind["l2"]["beyond_noise"] is False
     one_start = [dict(r, vertex_per_start=r["vertex_per_start"][:1]) for r in rows[:2]]
     assert differences(one_start)[0]["standard_error"] is None and differences(one_start)[0]["beyond_noise"] is None
+
+
+def test_envmap_model_fits_the_maps_rotation(tmp_path):
+    """Under "envmap" the fitted light is the environment map's rotation: its start error is light_deg, and it has a gradient."""
+    from ponymitsuba.bench.shading import ShadingBenchConfig, run, sky_with_sun_lobe
+
+    texels = sky_with_sun_lobe()
+    assert texels.shape == (16, 32, 3) and float(texels.min()) > 0
+    assert float(texels.amax(dim=(0, 2)).max()) > 4.0 * float(texels.amax(dim=(0, 2)).min())  # the lobe: a direction in azimuth
+    cfg = ShadingBenchConfig(models=("envmap",), kinds=("l1",), spaces=("linear",), frames=1, resolution=32, steps=1, starts=1, seeds=2,
+                             spp=2, target_spp=4, ref_spp=4, light_deg=20.0)
+    (row,) = run(cfg)["rows"]
+    assert row["light_deg_start"] == pytest.approx(20.0, abs=1e-3)
+    assert row["grad_bias"] >= 0 and row["light_deg"] != row["light_deg_start"]  # one Adam step moved the rotation

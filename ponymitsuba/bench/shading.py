@@ -3,7 +3,8 @@
 A clip of the built-in animal (a gallop, known root pose, bone rotations, albedo and light) is
 rendered with many samples under each light model ("shading": the Lambertian + ambient model
 the training uses; "pbr": Mitsuba's path tracer with shadows, sun and uniform sky, diffuse
-BSDF; "principled": the same with the principled BSDF, whose roughness is fitted too). For
+BSDF; "principled": the same with the principled BSDF, whose roughness is fitted too; "envmap": the diffuse path tracer lit by an environment map alone, a
+sky with a sun lobe, whose rotation is the fitted light). For
 each (light model x image loss x colour space), `starts` perturbed copies of the truth are
 fitted back with Adam through `losses.image_loss` alone (region "full" by default: the
 composited colour carries the silhouette's gradient too, also in "pbr" whose alpha has none),
@@ -11,7 +12,7 @@ and:
 
 * errors against the truth at the end: posed vertices (mean distance, mesh units; the animal is
   about 2 long), root rotation (deg), bone rotations (mean |Euler difference|, deg), albedo
-  (mean |linear difference|), light direction (deg), roughness ("principled");
+  (mean |linear difference|), light direction (deg; "envmap": the map's rotation), roughness ("principled");
 * steps and seconds to converge: the first step at which the mean over the fitted groups of
   (error / error at the start) falls to `converge_fraction` (None: not within the steps);
 * gradient noise at the first start: sqrt(sum of the per-parameter variances over `seeds`
@@ -41,7 +42,7 @@ import torch
 
 from ponymitsuba.errors import InputError
 
-LIGHT_MODELS = ("shading", "pbr", "principled")
+LIGHT_MODELS = ("shading", "pbr", "principled", "envmap")
 
 
 @dataclass
@@ -50,7 +51,9 @@ class ShadingBenchConfig:
 
     models: tuple[str, ...] = ("shading", "pbr")
     """Light models the clip is rendered and fitted with: "shading" (Lambertian + ambient), "pbr" (path traced,
-    diffuse BSDF) and / or "principled" (path traced, principled BSDF: its roughness is fitted too)."""
+    diffuse BSDF, sun and uniform sky), "principled" (the same with the principled BSDF: its roughness is fitted too)
+    and / or "envmap" (path traced, diffuse BSDF, lit by an environment map alone, a sky with a bright sun lobe:
+    its rotation about the vertical is the fitted light)."""
     kinds: tuple[str, ...] = ("l1", "l2", "charbonnier", "ssim", "ms_ssim", "gradient")
     """Image losses (`losses.ImageLossSettings.kind`)."""
     spaces: tuple[str, ...] = ("linear", "srgb")
@@ -123,10 +126,35 @@ class _Truth:
     root_translation: torch.Tensor  # [F, 3]
     albedo: torch.Tensor  # [3] linear
     light: torch.Tensor  # [3] unit, towards the light (world)
+    env_rotation: float = 0.6  # radians about world +y ("envmap")
     roughness: float = 0.4
     ambient: float = 0.3
     diffuse: float = 0.7
     images: dict = field(default_factory=dict)  # model -> [F, R, R, 4] target render
+
+    def light_value(self, model: str) -> torch.Tensor:
+        """The light the fit recovers: the direction [3], or under "envmap" the map's rotation (a scalar)."""
+        return torch.tensor(self.env_rotation) if model == "envmap" else self.light
+
+
+ENVMAP_SIZE = (16, 32)
+"""Rows x columns of the "envmap" model's lat-long map (row 0 the zenith)."""
+
+
+def sky_with_sun_lobe(size: tuple[int, int] = ENVMAP_SIZE, sun_elevation_deg: float = 45.0, sun_azimuth_deg: float = 60.0) -> torch.Tensor:
+    """Linear RGB texels [H, W, 3] of a lat-long sky: a blue gradient above the horizon, grey ground, and a bright
+    sun lobe (exp(20 (cos - 1)), peak 8) that gives the map a direction, so its rotation shows in the shading."""
+    height, width = size
+    theta = (torch.arange(height, dtype=torch.float64) + 0.5) / height * math.pi  # from the zenith
+    phi = (torch.arange(width, dtype=torch.float64) + 0.5) / width * 2.0 * math.pi
+    theta, phi = torch.meshgrid(theta, phi, indexing="ij")
+    directions = torch.stack([theta.sin() * phi.cos(), theta.cos(), theta.sin() * phi.sin()], dim=-1)  # y up
+    elevation, azimuth = math.radians(sun_elevation_deg), math.radians(sun_azimuth_deg)
+    sun = torch.tensor([math.cos(elevation) * math.cos(azimuth), math.sin(elevation), math.cos(elevation) * math.sin(azimuth)], dtype=torch.float64)
+    up = directions[..., 1:2]
+    sky = torch.where(up > 0, torch.tensor([0.20, 0.26, 0.38], dtype=torch.float64) * (1.0 - 0.4 * up), torch.tensor([0.10, 0.09, 0.08], dtype=torch.float64))
+    lobe = 8.0 * torch.exp(20.0 * ((directions @ sun)[..., None] - 1.0)) * torch.tensor([1.0, 0.95, 0.85], dtype=torch.float64)
+    return (sky + lobe).float()
 
 
 class _Clip:
@@ -150,21 +178,25 @@ class _Clip:
         self.faces = torch.as_tensor(self.instance.mesh.faces)
         self.cameras = torch.tensor(Camera.orbit(0.0, 10.0, 6.5).world_to_camera, dtype=torch.float32).expand(frames, 4, 4).contiguous()
         self.frames = frames
+        self.env_texels = sky_with_sun_lobe()
 
     def vertices(self, rotations, root_rotation, root_translation) -> torch.Tensor:
         return self.instance.pose(rotations, root_rotation, root_translation).float()
 
     def render(self, model: str, resolution: int, spp: int, seed: int, rotations, root_rotation, root_translation, albedo, light,
                roughness=None, silhouette_samples: int = 4096) -> torch.Tensor:
-        """[F, R, R, 4] premultiplied linear colour + alpha (roughness: a scalar tensor, "principled" only)."""
-        from ponymitsuba.render import Lights, PbrMaterial, RenderSettings, render
+        """[F, R, R, 4] premultiplied linear colour + alpha (light: the direction [3], or the map's rotation under
+        "envmap"; roughness: a scalar tensor, "principled" only)."""
+        from ponymitsuba.render import Lights, PbrLight, PbrMaterial, RenderSettings, render
         from ponymitsuba.scenes.pbr import PbrOptions
 
-        options = PbrOptions(bsdf="principled") if model == "principled" else PbrOptions()
+        options = {"principled": PbrOptions(bsdf="principled"), "envmap": PbrOptions(sun=False, envmap_resolution=ENVMAP_SIZE)}.get(model, PbrOptions())
         settings = RenderSettings(width=resolution, height=resolution, mode="shading" if model == "shading" else "pbr", spp=spp, spp_grad=spp,
                                   seed=seed, silhouette_samples=silhouette_samples, pbr=options)
         vertices = self.vertices(rotations, root_rotation, root_translation)
         lights = Lights(direction=light, ambient=torch.tensor(self.truth.ambient), diffuse=torch.tensor(self.truth.diffuse))
+        if model == "envmap":
+            lights = PbrLight(env_rotation=light, env_texels=self.env_texels)
         material = None
         if model == "principled":
             material = PbrMaterial(roughness=torch.as_tensor(self.truth.roughness if roughness is None else roughness, dtype=torch.float32))
@@ -208,8 +240,13 @@ class _Params(torch.nn.Module):
         self.rotations = torch.nn.Parameter(truth.rotations + math.radians(cfg.bone_deg) * torch.randn(truth.rotations.shape, generator=generator))
         albedo_logit = torch.logit(truth.albedo) + cfg.albedo_logit * torch.randn(3, generator=generator)
         self.albedo_raw = torch.nn.Parameter(albedo_logit)
-        light = _compose_axis_angle(_random_rotation(1, cfg.light_deg, generator), torch.zeros(1, 3))
-        self.light = torch.nn.Parameter(_axis_angle_matrix(light)[0].float() @ truth.light)
+        turn = _random_rotation(1, cfg.light_deg, generator)  # the same draws under every model: starts stay paired
+        if model == "envmap":  # the map turned by light_deg, either way
+            self.light = torch.nn.Parameter(truth.light_value(model) + math.copysign(math.radians(cfg.light_deg), float(turn[0, 0])))
+        else:
+            light = _compose_axis_angle(turn, torch.zeros(1, 3))
+            self.light = torch.nn.Parameter(_axis_angle_matrix(light)[0].float() @ truth.light)
+        self.model = model
         roughness_logit = math.log(truth.roughness / (1.0 - truth.roughness)) + cfg.roughness_logit * float(torch.randn(1, generator=generator))
         self.roughness_raw = torch.nn.Parameter(torch.tensor(roughness_logit), requires_grad=model == "principled")
 
@@ -219,8 +256,9 @@ class _Params(torch.nn.Module):
     def albedo(self) -> torch.Tensor:
         return torch.sigmoid(self.albedo_raw)
 
-    def direction(self) -> torch.Tensor:
-        return torch.nn.functional.normalize(self.light, dim=0)
+    def light_value(self) -> torch.Tensor:
+        """The light direction (unit), or the map's rotation under "envmap"."""
+        return self.light if self.model == "envmap" else torch.nn.functional.normalize(self.light, dim=0)
 
     def groups(self) -> dict[str, list[torch.nn.Parameter]]:
         groups = {"root": [self.root_rotation, self.root_translation], "bones": [self.rotations], "albedo": [self.albedo_raw],
@@ -241,7 +279,10 @@ class _Params(torch.nn.Module):
                 "bones_deg": float(torch.rad2deg((self.rotations - truth.rotations).abs()).mean()),
                 "albedo": float((self.albedo() - truth.albedo).abs().mean()),
             }
-            out["light_deg"] = float(torch.rad2deg(torch.arccos((self.direction() @ truth.light).clamp(-1.0, 1.0))))
+            if self.model == "envmap":
+                out["light_deg"] = abs(math.degrees(float(self.light) - truth.env_rotation))
+            else:
+                out["light_deg"] = float(torch.rad2deg(torch.arccos((self.light_value() @ truth.light).clamp(-1.0, 1.0))))
             if self.roughness_raw.requires_grad:
                 out["roughness"] = abs(float(self.roughness()) - truth.roughness)
         return out
@@ -256,7 +297,7 @@ def _loss(clip: _Clip, params: _Params, model: str, settings, spp: int, seed: in
     from ponymitsuba.losses import image_loss
 
     image = clip.render(model, resolution, spp, seed, params.rotations, params.root_rotation, params.root_translation, params.albedo(),
-                        params.direction(), params.roughness(), silhouette_samples)
+                        params.light_value(), params.roughness(), silhouette_samples)
     target = clip.truth.images[model]
     return image_loss(image[..., :3].permute(0, 3, 1, 2), target[..., :3].permute(0, 3, 1, 2), image[..., 3], target[..., 3], settings).mean()
 
@@ -315,7 +356,7 @@ def run(cfg: ShadingBenchConfig, progress=None) -> dict:
     for model in cfg.models:
         with torch.no_grad():
             truth.images[model] = clip.render(model, cfg.resolution, cfg.target_spp, cfg.seed + 12345, truth.rotations, truth.root_rotation,
-                                              truth.root_translation, truth.albedo, truth.light)
+                                              truth.root_translation, truth.albedo, truth.light_value(model))
         for kind in cfg.kinds:
             for space in cfg.spaces:
                 settings = ImageLossSettings(kind=kind, space=space, region=cfg.region, normalise="image").validate("bench shading")
@@ -441,11 +482,11 @@ def _write_plots(report: dict, out: Path) -> list[str]:
 
     figure, ax = plt.subplots(figsize=(6, 4.5))
     for row in rows:
-        marker = {"shading": "o", "pbr": "s"}.get(row["model"], "^")
+        marker = {"shading": "o", "pbr": "s", "principled": "^", "envmap": "D"}.get(row["model"], "x")
         ax.scatter(row["grad_noise"], row["grad_bias"], marker=marker, color="tab:blue" if row["space"] == "linear" else "tab:orange")
         ax.annotate(f"{row['kind']}", (row["grad_noise"], row["grad_bias"]), fontsize=6)
     ax.set(xlabel="gradient noise (std / |mean|)", ylabel="gradient bias (|mean - ref| / |ref|)",
-           title="gradients at the start (o shading, s pbr, ^ principled; orange sRGB)", xscale="log", yscale="log")
+           title="gradients at the start (o shading, s pbr, ^ principled, D envmap; orange sRGB)", xscale="log", yscale="log")
     figure.tight_layout()
     figure.savefig(out / "noise_bias.png", dpi=110)
     written.append("noise_bias.png")
