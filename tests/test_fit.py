@@ -469,3 +469,47 @@ def test_library_motions_rank_the_motion_a_clip_was_posed_with_first(tmp_path):
     losses = [info["loss"] for _, info in motions]
     assert losses == sorted(losses) and all(loss < info["rest_loss"] for loss, (_, info) in zip(losses, motions))
     assert len({(m["gait"], m["lead"], m["phase0"], m["phase_step"]) for _, m in motions}) == 3
+
+
+def test_the_search_mesh_is_a_decimated_subset_of_the_fit_mesh():
+    import torch
+
+    from ponymitsuba.instance import builtin_instance
+    from ponymitsuba.train.fit.context import search_mesh
+
+    instance = builtin_instance(0, skinning="public")
+    rest, faces = instance.rest_vertices, torch.as_tensor(instance.mesh.faces)
+    index, search_faces = search_mesh(rest, faces, 1250)
+    assert 1000 <= len(search_faces) <= 1300 < len(faces)
+    assert int(search_faces.max()) == len(index) - 1 and len(torch.unique(index)) == len(index)
+    # every face of the search mesh lies on the fit mesh's vertices: a posed copy is rest[index]
+    assert index.min() >= 0 and index.max() < len(rest)
+    assert search_mesh(rest, faces, None) == (None, None) and search_mesh(rest, faces, len(faces)) == (None, None)
+    with pytest.raises(InputError, match="search_faces"):
+        FitConfig(search_faces=10).validate()
+
+
+def test_bone_search_on_the_search_mesh_finds_the_same_leg_pose():
+    """The grid search of the front leg (the test above) scored on a 1,250-face search mesh finds the same angles."""
+    import math
+
+    import torch
+
+    from ponymitsuba.rig.skeleton import FRONT_LEFT, mid_bone, top_bone
+    from ponymitsuba.train.fit import search_bones
+
+    resolution, frames = 64, 2
+    hip, knee = top_bone(FRONT_LEFT), mid_bone(FRONT_LEFT)
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0, search_faces=1250), resolution, frames)
+    assert ctx.search_faces is not None and len(ctx.search_faces) < len(ctx.faces)
+    with torch.no_grad():
+        truth = model.to_angles(model.articulation.detach()).clone()
+        truth[:, hip, 0] = math.radians(-35.0)
+        truth[:, knee, 0] = math.radians(25.0)
+    targets = _mask_targets(_target_alpha(ctx, model, truth, resolution))  # rendered on the whole fit mesh
+
+    search_bones(ctx, model, targets, seed=3)
+
+    found = model.to_angles(model.articulation.detach())
+    np.testing.assert_allclose(np.degrees(found[:, hip, 0].numpy()), -35.0, atol=0.5)
+    np.testing.assert_allclose(np.degrees(found[:, knee, 0].numpy()), 25.0, atol=0.5)

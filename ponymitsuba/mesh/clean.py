@@ -59,6 +59,11 @@ class CleanOptions:
     """Reduce to about this many faces (quadric edge collapse), or with `remesh`
     set the isotropic edge length that gives about this many. None: keep."""
 
+    optimal_placement: bool = True
+    """Decimation places each collapsed edge's vertex where the quadric error is least (a new
+    vertex); False keeps one of the edge's two vertices, so every vertex of the result is one of
+    the input's (`cleaned_to_input` has no -1) and a posed copy of the input indexes it."""
+
     remesh: bool = False
     """Isotropic remeshing (uniform triangles) instead of decimation. All
     vertices become new (`cleaned_to_input` is -1 nearly everywhere)."""
@@ -293,7 +298,7 @@ def clean_mesh(mesh: TriMesh, options: CleanOptions | None = None) -> CleanResul
     if opt.remesh:
         step("isotropic remeshing", lambda x: _remesh(x, opt.target_faces))
     elif opt.target_faces is not None:
-        step("quadric decimation", lambda x: _decimate(x, int(opt.target_faces)))
+        step("quadric decimation", lambda x: _decimate(x, int(opt.target_faces), opt.optimal_placement))
     if opt.remesh or opt.target_faces is not None:
         step("remove zero-area faces", _filter("meshing_remove_null_faces"))
         step("remove unreferenced vertices", _filter("meshing_remove_unreferenced_vertices"))
@@ -462,12 +467,12 @@ def _orient_outward(w: _Work) -> tuple[_Work, str]:
     return w.with_faces(f), f"flipped {int((vol < 0).sum())} of {n} component(s)"
 
 
-def _decimate(w: _Work, target: int) -> tuple[_Work, str]:
+def _decimate(w: _Work, target: int, optimal_placement: bool = True) -> tuple[_Work, str]:
     if target >= len(w.f):
         return w, f"skipped: already {len(w.f)} <= {target} faces"
     ms = w.meshset()
     decimate(ms, targetfacenum=max(int(target), 4), preservetopology=True, preserveboundary=True,
-             optimalplacement=True, planarquadric=True, autoclean=True)
+             optimalplacement=bool(optimal_placement), planarquadric=True, autoclean=True)
     return _Work.of(ms), ""
 
 

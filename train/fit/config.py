@@ -29,6 +29,11 @@ class FitConfig:
     fit_faces: int | None = 5000
     """Decimate a larger instance mesh to about this many faces for fitting (the input mesh is
     still the one posed and written); None fits the cleaned mesh as it is."""
+    search_faces: int | None = None
+    """Score the discrete moves' candidates (gait library, leg exchanges, grid and tail-pivot
+    searches, propagation: `frame_costs`) on the fit mesh decimated to about this many faces,
+    keeping a subset of its vertices, so that each candidate's scene builds faster; the Adam
+    stages, the finalists' scores and the outputs use the whole fit mesh. None: the fit mesh."""
     hypotheses: int = 8
     """Initial yaws tried, evenly spaced over 360 degrees."""
     hypothesis_steps: int = 20
@@ -155,6 +160,8 @@ class FitConfig:
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
         if int(self.library_motions) < 1:
             raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
+        if self.search_faces is not None and int(self.search_faces) < 100:
+            raise InputError(f"fit: search_faces must be None or >= 100, got {self.search_faces}")
         if not 0.0 < self.max_angle_deg < 180.0:
             raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
         if self.shading not in SHADINGS:

@@ -36,6 +36,23 @@ def clip_targets(frames, resolution: int) -> Targets:
     return Targets(masks.float(), dts.float(), images.contiguous().float(), resolution)
 
 
+def search_mesh(rest: torch.Tensor, faces: torch.Tensor, target_faces: int | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The fit mesh decimated to about `target_faces` faces on a subset of its vertices: (indices [V'] into
+    `rest` [V, 3], faces [F', 3] indexing those), or (None, None) when no decimation is asked or needed."""
+    from ponymitsuba.errors import MeshError
+    from ponymitsuba.mesh.clean import CleanOptions, clean_mesh
+    from ponymitsuba.mesh.types import TriMesh
+
+    if target_faces is None or int(target_faces) >= len(faces):
+        return None, None
+    result = clean_mesh(TriMesh(rest.detach().double().numpy(), faces.numpy(), name="fit mesh"),
+                        CleanOptions(target_faces=int(target_faces), optimal_placement=False))
+    index = np.asarray(result.cleaned_to_input)
+    if (index < 0).any():  # pymeshlab moved a vertex after all
+        raise MeshError(f"the search mesh at {target_faces} faces has {int((index < 0).sum())} vertices that are not the fit mesh's", "fit mesh")
+    return torch.as_tensor(index, dtype=torch.long), torch.as_tensor(result.mesh.faces, dtype=torch.long)
+
+
 def _default_world_to_camera() -> np.ndarray:
     from ponymitsuba.scenes.camera import Camera
 
@@ -59,11 +76,14 @@ class FitContext:
     rest: torch.Tensor = field(init=False)  # [V, 3]
     faces: torch.Tensor = field(init=False)  # [F, 3]
     w2c: torch.Tensor = field(init=False)  # [4, 4] float32
+    search_vertices: torch.Tensor | None = field(init=False)  # [V'] indices into `rest` of the search mesh (None: the fit mesh)
+    search_faces: torch.Tensor | None = field(init=False)  # [F', 3] the search mesh's faces, indexing `search_vertices`
 
     def __post_init__(self) -> None:
         self.rest = self.instance.rest_vertices
         self.faces = torch.as_tensor(self.instance.mesh.faces)
         self.w2c = torch.tensor(self.world_to_camera, dtype=torch.float32)
+        self.search_vertices, self.search_faces = search_mesh(self.rest, self.faces, self.cfg.search_faces)
 
     @property
     def shade(self) -> bool:

@@ -12,20 +12,22 @@ from ponymitsuba.train.fit.context import FitContext, Targets
 from ponymitsuba.train.fit.model import ClipModel
 
 
-def render_clip(ctx: FitContext, model: ClipModel, vertices: torch.Tensor, resolution: int, shade: bool, seed: int, spp: int = 4) -> torch.Tensor:
+def render_clip(ctx: FitContext, model: ClipModel, vertices: torch.Tensor, resolution: int, shade: bool, seed: int, spp: int = 4,
+                faces: torch.Tensor | None = None) -> torch.Tensor:
     """Renders [N, R, R, 4] (colour premultiplied, alpha) of posed vertices [N, V, 3] in the crop camera,
     with the model's light and albedo (mode `cfg.shading`: "shading" or "pbr", the latter with the
-    model's material) or the mask alone."""
+    model's material) or the mask alone; `faces` [F, 3] index `vertices` (default: the fit mesh's)."""
     from ponymitsuba.render import RenderSettings, render
 
     cfg = ctx.cfg
+    faces = ctx.faces if faces is None else faces
     mode = cfg.shading if shade else "mask"
     if mode == "pbr":
         settings = RenderSettings(mode=mode, width=resolution, height=resolution, fov_deg=ctx.fov, seed=seed, spp=spp, pbr=cfg.pbr)
-        return render(vertices, ctx.faces, ctx.w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(),
+        return render(vertices, faces, ctx.w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(),
                       settings=settings, material=model.material())
     settings = RenderSettings(mode=mode, width=resolution, height=resolution, fov_deg=ctx.fov, seed=seed, spp=spp)
-    return render(vertices, ctx.faces, ctx.w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(), settings=settings)
+    return render(vertices, faces, ctx.w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(), settings=settings)
 
 
 def image_terms(image: torch.Tensor, targets: Targets, cfg: FitConfig, shade: bool) -> tuple[torch.Tensor, dict]:
@@ -74,13 +76,16 @@ def score(ctx: FitContext, model: ClipModel, seed: int) -> float:
 
 
 def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, candidates: torch.Tensor, chunk: int = 8, spp: int = 4) -> torch.Tensor:
-    """Image loss [C, T] of every frame of the clip posed with each raw articulation of `candidates` [C, T, 20, 3]."""
+    """Image loss [C, T] of every frame of the clip posed with each raw articulation of `candidates` [C, T, 20, 3],
+    rendered on the search mesh (`FitConfig.search_faces`) where there is one."""
     frames = candidates.shape[1]
     weights = model.rig.weights(ctx.rest)
     costs = []
     for start in range(0, len(candidates), chunk):
         raw = candidates[start : start + chunk]
         vertices = torch.cat([model.vertices(ctx.rest, weights=weights, rotations=model.to_angles(r)) for r in raw])
-        image = render_clip(ctx, model, vertices, targets.resolution, ctx.shade, seed, spp=spp)
+        if ctx.search_vertices is not None:
+            vertices = vertices[:, ctx.search_vertices]
+        image = render_clip(ctx, model, vertices, targets.resolution, ctx.shade, seed, spp=spp, faces=ctx.search_faces)
         costs.append(image_terms(image, targets.repeat(len(raw)), ctx.cfg, ctx.shade)[0].reshape(len(raw), frames))
     return torch.cat(costs)
