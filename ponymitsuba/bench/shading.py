@@ -470,10 +470,11 @@ def _write_plots(report: dict, out: Path) -> list[str]:
 
     figure, ax = plt.subplots(figsize=(max(6, 0.5 * len(rows)), 4))
     labels = [f"{r['model']}\n{r['kind']}\n{r['space']}" for r in rows]
-    ax.bar(range(len(rows)), [r["vertex"] for r in rows], color=["tab:blue" if r["space"] == "linear" else "tab:orange" for r in rows])
+    ax.bar(range(len(rows)), [r["vertex"] for r in rows], color=["tab:blue" if r["space"] == "linear" else "tab:orange" for r in rows],
+           yerr=[r.get("vertex_std") or 0.0 for r in rows], capsize=2, error_kw={"linewidth": 0.8})  # bars: sd over the starts
     ax.axhline(sum(r["vertex_start"] for r in rows) / len(rows), color="grey", linewidth=0.8, label="at the start")
     ax.set_xticks(range(len(rows)), labels, fontsize=6)
-    ax.set(ylabel="mean vertex error (mesh units)", title="final vertex error (blue: linear, orange: sRGB)")
+    ax.set(ylabel="mean vertex error (mesh units)", title="final vertex error, sd over the starts (blue: linear, orange: sRGB)")
     ax.legend()
     figure.tight_layout()
     figure.savefig(out / "final_errors.png", dpi=110)
