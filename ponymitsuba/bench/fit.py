@@ -227,7 +227,9 @@ def write_outputs(report: dict, out: str | Path) -> list[str]:
 
     out = Path(out)
     write_text_atomic(out / "fit_bench.json", json.dumps(report, indent=1))
-    write_text_atomic(out / "fit_bench.md", f"`fit` on {len(report['rows'])} clips, {report['seconds']:.0f} s in all.\n\n" + markdown_table(report) + "\n")
+    reused = sum(1 for row in report["rows"] if row.get("reused"))
+    header = f"`fit` on {len(report['rows'])} clips" + (f" ({reused} reused from an earlier run)" if reused else "") + f", {report['seconds']:.0f} s in this run."
+    write_text_atomic(out / "fit_bench.md", header + "\n\n" + markdown_table(report) + "\n")
     return ["fit_bench.json", "fit_bench.md"]
 
 
