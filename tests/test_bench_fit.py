@@ -75,3 +75,22 @@ def test_bench_fit_resumes_finished_clips(tmp_path, monkeypatch):
     assert bench_fit.run(other, tmp_path / "out")["rows"][0]["reused"] is False and len(calls) == 3
     bench_fit.run(bench_fit.FitBenchConfig(**{**other.__dict__, "overwrite": True}), tmp_path / "out")
     assert len(calls) == 4
+
+
+def test_a_fit_config_field_added_since_at_its_default_still_matches():
+    from dataclasses import asdict
+
+    from ponymitsuba.train.fit import FitConfig
+
+    wanted = json.loads(json.dumps({"clip": {"name": "walk"}, "frames": 10, "resolution": 256, "spp": 16, "fit_config": asdict(FitConfig())}))
+    older = json.loads(json.dumps(wanted))
+    del older["fit_config"]["search_faces"]  # a marker written before the field existed
+    assert bench_fit._same_fit(older, wanted)
+    changed = json.loads(json.dumps(wanted))
+    changed["fit_config"]["search_faces"] = 1500
+    assert not bench_fit._same_fit(older, changed)  # the new field away from its default: another fit
+    assert not bench_fit._same_fit({**older, "frames": 5}, wanted)
+    removed = json.loads(json.dumps(older))
+    removed["fit_config"]["a_removed_move"] = True
+    assert not bench_fit._same_fit(removed, wanted)
+    assert not bench_fit._same_fit(None, wanted)

@@ -180,7 +180,7 @@ def run(cfg: FitBenchConfig, out: str | Path, progress=None, show_progress: bool
         fit_dir = out / "fits" / clip.name
         marker = json.loads(json.dumps({"clip": asdict(clip), "frames": cfg.frames, "resolution": cfg.resolution, "spp": cfg.spp,
                                         "fit_config": asdict(fit_cfg)}))  # as it reads back (tuples as lists)
-        reused = not cfg.overwrite and _finished_fit(fit_dir) == marker
+        reused = not cfg.overwrite and _same_fit(_finished_fit(fit_dir), marker)
         if not reused:
             (fit_dir / BENCH_MARKER).unlink(missing_ok=True)
             fit_clip(clip_dir, mesh, fit_dir, fit_cfg, show_progress=show_progress)
@@ -194,6 +194,21 @@ def run(cfg: FitBenchConfig, out: str | Path, progress=None, show_progress: bool
 
 BENCH_MARKER = "bench_fit.json"
 """Written into a clip's fit folder once its fit has finished: what it was fitted from (the resume check)."""
+
+
+def _same_fit(finished: dict | None, wanted: dict) -> bool:
+    """Whether a finished fit's marker is the fit `wanted` describes. A `FitConfig` field the marker lacks (added
+    to the fit since) counts as the same when `wanted` has it at its default: new switches default to the old
+    behaviour, so a table measured before a field existed stays reusable."""
+    from ponymitsuba.train.fit import FitConfig
+
+    if finished is None or {k: v for k, v in finished.items() if k != "fit_config"} != {k: v for k, v in wanted.items() if k != "fit_config"}:
+        return False
+    defaults = json.loads(json.dumps(asdict(FitConfig())))
+    old, new = finished.get("fit_config", {}), wanted["fit_config"]
+    if set(old) - set(new):
+        return False  # a field since removed: the old fit may have run a move that is gone
+    return all(old[k] == v if k in old else v == defaults.get(k) for k, v in new.items())
 
 
 def _finished_fit(fit_dir: Path) -> dict | None:
