@@ -158,7 +158,8 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def run(cfg: FitBenchConfig, out: str | Path, progress=None, show_progress: bool = False) -> dict:
-    """Render (or reuse) and fit every clip of `cfg`; returns the report (rows and summary)."""
+    """Render (or reuse) and fit every clip of `cfg`, writing `OUTPUTS` under `out` as each clip ends; returns the
+    report (rows and summary)."""
     from ponymitsuba.config import apply_overrides
     from ponymitsuba.io.atomic import write_text_atomic
     from ponymitsuba.train.fit import FitConfig, fit_clip
@@ -237,15 +238,19 @@ def markdown_table(report: dict) -> str:
     return "\n".join(lines)
 
 
+OUTPUTS = ("fit_bench.json", "fit_bench.md")
+"""What `write_outputs` writes under the benchmark's folder."""
+
+
 def write_outputs(report: dict, out: str | Path) -> list[str]:
     from ponymitsuba.io.atomic import write_text_atomic
 
     out = Path(out)
-    write_text_atomic(out / "fit_bench.json", json.dumps(report, indent=1))
+    write_text_atomic(out / OUTPUTS[0], json.dumps(report, indent=1))
     reused = sum(1 for row in report["rows"] if row.get("reused"))
     header = f"`fit` on {len(report['rows'])} clips" + (f" ({reused} reused from an earlier run)" if reused else "") + f", {report['seconds']:.0f} s in this run."
-    write_text_atomic(out / "fit_bench.md", header + "\n\n" + markdown_table(report) + "\n")
-    return ["fit_bench.json", "fit_bench.md"]
+    write_text_atomic(out / OUTPUTS[1], header + "\n\n" + markdown_table(report) + "\n")
+    return list(OUTPUTS)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -272,8 +277,8 @@ def main(args: argparse.Namespace) -> int:
             print(f"  {row['clip']}: mask IoU {row['mask_iou']:.3f}, PCK visible {_cell(row.get('pck_visible'))}, "
                   f"leg swaps {_cell(row.get('leg_swap_rate'))} ({row['seconds']:.0f} s{', reused' if row['reused'] else ''})", file=sys.stderr)
 
-    report = run(cfg, args.out, progress, show_progress=not (args.quiet or args.json))
-    print_report(report, args.json, markdown_table(report), write_outputs(report, args.out), args.out)
+    report = run(cfg, args.out, progress, show_progress=not (args.quiet or args.json))  # its outputs are written by now
+    print_report(report, args.json, markdown_table(report), list(OUTPUTS), args.out)
     return 0
 
 

@@ -33,6 +33,7 @@ import argparse
 import dataclasses
 import json
 import math
+import statistics
 import sys
 import time
 from dataclasses import dataclass, field
@@ -388,11 +389,8 @@ def run(cfg: ShadingBenchConfig, progress=None) -> dict:
 
 
 def _std(values: list[float]) -> float | None:
-    """Sample standard deviation (None below two values)."""
-    if len(values) < 2:
-        return None
-    mean = sum(values) / len(values)
-    return math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    """Sample standard deviation (None below two values, where `statistics.stdev` raises)."""
+    return statistics.stdev(values) if len(values) >= 2 else None
 
 
 def differences(rows: list[dict], reference: tuple[str, str] = ("l1", "linear")) -> list[dict]:
