@@ -75,12 +75,16 @@ class BatchScene:
         needed = 2.0 * (depth * math.tan(half_diagonal_fov) + lateral) + 1.0
         return float(2.0 ** math.ceil(math.log2(needed)))
 
-    def set_frames(self, vertices_cam: np.ndarray, albedo: np.ndarray | None, half_diagonal_fov: float, normals: np.ndarray | None = None) -> dict:
-        """Write B frames (camera-space vertices (B, V, 3)); returns the grad-tracking variables written.
+    def set_frames(self, vertices_cam: np.ndarray, albedo: np.ndarray | None, half_diagonal_fov: float, normals: np.ndarray | None = None,
+                   track_grad: bool = True) -> dict:
+        """Write B frames (camera-space vertices (B, V, 3)); returns the variables written.
 
-        Gradient tracking is enabled before the single `params.update()`: a
-        mesh takes part in silhouette sampling only if its positions track
-        gradients when its acceleration structure is built.
+        With `track_grad`, gradient tracking is enabled before the single
+        `params.update()`: a mesh takes part in silhouette sampling only if its
+        positions track gradients when its acceleration structure is built.
+        Without it (a forward-only render: the fit's searches score thousands
+        of poses) the update skips that precomputation, about a quarter of its
+        time; the primal image is the same.
         """
         mi = mitsuba()
         import drjit as dr
@@ -91,11 +95,13 @@ class BatchScene:
         written = {"vertices": [], "albedo": []}
         for b in range(self.frames):
             positions = mi.Float(np.ascontiguousarray(vertices_cam[b] + self.offsets[b], dtype=np.float32).ravel())
-            dr.enable_grad(positions)
+            if track_grad:
+                dr.enable_grad(positions)
             self.params[f"{object_key(b)}.vertex_positions"] = positions
             if self.with_albedo and albedo is not None:
                 values = mi.Float(np.ascontiguousarray(albedo[b], dtype=np.float32).ravel())
-                dr.enable_grad(values)
+                if track_grad:
+                    dr.enable_grad(values)
                 self.params[f"{object_key(b)}.vertex_albedo"] = values
             if self.with_albedo and normals is not None:  # kept by Mitsuba instead of recomputed
                 self.params[f"{object_key(b)}.vertex_normals"] = mi.Float(np.ascontiguousarray(normals[b], dtype=np.float32).ravel())

@@ -214,6 +214,39 @@ def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
     np.testing.assert_allclose(np.degrees(found[:, knee, 0].numpy()), 25.0, atol=0.5)
 
 
+def test_split_tail_search_finds_a_tail_pose_in_fewer_renders():
+    """The target's tail is raised (base flexion), its tip bent the other way and the base
+    turned sideways by 15 degrees, all on the search grids: the split search (the two flexions on one grid,
+    then the side angle) finds all three, scoring 53 poses a frame instead of the joint grid's 240."""
+    import math
+
+    import torch
+
+    from ponymitsuba.rig.skeleton import TAIL_BASE, TAIL_TIP
+    from ponymitsuba.train.fit import BONE_SEARCH_GROUPS, SPLIT_TAIL_BONE_SEARCH_GROUPS, search_bones
+
+    def poses(groups, names):
+        return sum(math.prod(len(grid) for _, _, grid in entries) for name, entries in groups if name in names)
+
+    assert poses(SPLIT_TAIL_BONE_SEARCH_GROUPS, ("tail", "tail_side")) == 53 and poses(BONE_SEARCH_GROUPS, ("tail",)) == 240
+    resolution, frames = 64, 2
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0, split_tail_search=True), resolution, frames)
+    with torch.no_grad():
+        truth = model.to_angles(model.articulation.detach()).clone()
+        truth[:, TAIL_BASE, 0] = math.radians(-30.0)
+        truth[:, TAIL_TIP, 0] = math.radians(35.0)
+        truth[:, TAIL_BASE, 1] = math.radians(15.0)
+    targets = _mask_targets(_target_alpha(ctx, model, truth, resolution))
+
+    changed = search_bones(ctx, model, targets, seed=3)
+
+    found = np.degrees(model.to_angles(model.articulation.detach()).numpy())
+    assert changed["tail"] == frames and changed["tail_side"] == frames, changed
+    np.testing.assert_allclose(found[:, TAIL_BASE, 0], -30.0, atol=0.5)
+    np.testing.assert_allclose(found[:, TAIL_TIP, 0], 35.0, atol=0.5)
+    np.testing.assert_allclose(np.abs(found[:, TAIL_BASE, 1]), 15.0, atol=0.5)  # towards or away from this side camera: barely told apart
+
+
 def test_propagation_carries_a_part_from_the_frames_that_found_it_into_one_that_did_not():
     """Every target frame has the front left leg in one pose off every search grid (twist
     included); the fit has it in all frames but one, where the leg is straight:
@@ -253,9 +286,11 @@ def test_propagation_carries_a_part_from_the_frames_that_found_it_into_one_that_
     torch.testing.assert_close(found[:, leg.stop :], expected[:, leg.stop :])
 
 
-def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():
+@pytest.mark.parametrize("split_tail", [False, True])
+def test_tail_root_search_finds_the_pivot_the_target_was_posed_with(split_tail):
     """The target's tail bone pivots 0.3 above and 0.1 behind the heuristic joint, flexed 35
-    degrees: `_search_tail_root` moves the fit's pivot there and finds the flexion."""
+    degrees: `search_tail_root` moves the fit's pivot there and finds the flexion (with its side
+    angle on the grid too, or, `split_tail_search`, the flexion alone)."""
     import math
 
     import torch
@@ -263,7 +298,7 @@ def test_tail_root_search_finds_the_pivot_the_target_was_posed_with():
     from ponymitsuba.train.fit import TAIL_BONE, search_tail_root
 
     resolution, frames, offset = 96, 2, (0.0, 0.3, -0.1)
-    ctx, model = _side_view(FitConfig(rgb_weight=0.0), resolution, frames)
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0, split_tail_search=split_tail), resolution, frames)
     joint = int(ctx.instance.skeleton.bones[TAIL_BONE][0])
     heuristic = model.rig.base_joints[joint].clone()
     with torch.no_grad():

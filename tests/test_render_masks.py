@@ -136,3 +136,22 @@ def test_released_scenes_are_rebuilt_and_render_the_same():
     assert release_scenes(keep_frames=2) == 0
     assert torch.equal(render(verts, faces, w2c, settings=settings), six)  # rebuilt on demand
     assert torch.equal(render(verts[:2], faces, w2c, settings=settings), two)
+
+
+@pytest.mark.parametrize("mode", ["mask", "shading"])
+def test_forward_only_render_is_the_same_image_and_a_later_backward_still_works(posed_animal, mode):
+    """A render nobody differentiates writes its scene without gradient tracking (faster
+    updates); it must give the same image as a tracked one (to float rounding: the kernels
+    traced differ, as two tracked renders' do after an untracked one), and the tracked render
+    after it its gradients."""
+    verts, faces = posed_animal
+    cam = torch.tensor(Camera.orbit(60.0, 15.0).world_to_camera, dtype=torch.float32)
+    lights = Lights(torch.tensor([0.3, 0.8, 0.5]), torch.tensor(0.3), torch.tensor(0.7))
+    settings = RenderSettings(mode=mode, width=48, height=48, spp=2, seed=5)
+    with torch.no_grad():
+        untracked = render(verts[None], faces, cam, lights, torch.tensor([0.6, 0.5, 0.4]), settings)
+    tracked_verts = verts[None].clone().requires_grad_(True)
+    tracked = render(tracked_verts, faces, cam, lights, torch.tensor([0.6, 0.5, 0.4]), settings)
+    assert float((untracked - tracked.detach()).abs().max()) < 1e-6
+    tracked[..., 3].sum().backward()
+    assert tracked_verts.grad is not None and float(tracked_verts.grad.abs().sum()) > 0

@@ -35,6 +35,7 @@ class FrameArrays:
     normals: np.ndarray | None = None  # (B, V, 3) host-computed normals (deterministic renders)
     pbr: dict | None = None  # mode "pbr": per-frame light and material arrays (B, ...) by `scenes.pbr.KEY_*`
     vertex_grad: bool = True  # mode "pbr": False skips the silhouette sampling of a vertex gradient nobody asked for
+    track_grad: bool = True  # batched modes: False (no input needs a gradient) writes the scene without gradient tracking
 
     @property
     def frames(self) -> int:
@@ -193,7 +194,7 @@ class BatchedBackend:
         from ponymitsuba.integrators.batched import render_primal
 
         scene = self._scene(arrays.frames)
-        written = scene.set_frames(arrays.vertices, arrays.albedo, self.camera.half_diagonal_fov, arrays.normals)
+        written = scene.set_frames(arrays.vertices, arrays.albedo, self.camera.half_diagonal_fov, arrays.normals, track_grad=arrays.track_grad)
         image = render_primal(scene, self.camera, arrays.albedo is not None, self._lights(arrays, False), spp, _opaque_seed(seed))
         return np.array(image, dtype=np.float32), (written, scene.generation)
 

@@ -253,6 +253,7 @@ class _MitsubaRender(torch.autograd.Function):
 
         shading = settings.mode in ("shading", "pbr")
         arrays = FrameArrays(np32(vertices_cam), np32(light_dir_cam), np32(ambient), np32(diffuse), np32(albedo) if shading else None)
+        arrays.track_grad = any(ctx.needs_input_grad[:5])
         if shading and settings.deterministic:
             from ponymitsuba.mesh.types import vertex_normals
 

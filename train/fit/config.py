@@ -68,7 +68,7 @@ class FitConfig:
     astray in a few frames while its neighbours found it gets their pose back. 0: off."""
     bone_search: bool = True
     """Halfway through and at the end of the coarse stage, search the tail's and each leg's
-    angles on a grid in every frame (`BONE_SEARCH_GROUPS`) and keep the clip-level choice
+    angles on a grid in every frame (`bone_search_groups`) and keep the clip-level choice
     (`search_smoothness`) where it lowers the loss: parts that cast no silhouette edge near
     their target get no gradient from the masks."""
     search_smoothness: float = 0.1
@@ -76,6 +76,10 @@ class FitConfig:
     search chooses them, over the whole clip by dynamic programming (`smooth_choice`); 0: each
     frame on its own. A part the frame's image cannot place (a leg behind another) then follows
     its neighbours."""
+    split_tail_search: bool = False
+    """Search the tail's two flexions and then its side angle (`SPLIT_TAIL_BONE_SEARCH_GROUPS`: 53
+    poses a frame) instead of all three on one grid (240), and the tail pivot's places with the
+    flexion alone (8 poses a place instead of 40)."""
     tail_root_search: bool = True
     """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
     the rig, see `searches.TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower

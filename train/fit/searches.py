@@ -88,9 +88,24 @@ _TAIL_SIDE = (-40.0, -15.0, 15.0, 40.0)
 _HIP_GRID = (-50.0, -35.0, -20.0, -5.0, 10.0, 25.0, 40.0)
 _KNEE_GRID = (-50.0, -25.0, 0.0, 25.0, 50.0)
 _LEG_SEARCH_ORDER = (FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT)
+_LEG_GROUPS = tuple((LEG_NAMES[leg], ((top_bone(leg), 0, _HIP_GRID), (mid_bone(leg), 0, _KNEE_GRID))) for leg in _LEG_SEARCH_ORDER)
 BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = (
     ("tail", ((TAIL_BASE, 0, _TAIL_FLEX), (TAIL_BASE, 1, (0.0,) + _TAIL_SIDE), (TAIL_TIP, 0, _TAIL_TIP_FLEX))),
-) + tuple((LEG_NAMES[leg], ((top_bone(leg), 0, _HIP_GRID), (mid_bone(leg), 0, _KNEE_GRID))) for leg in _LEG_SEARCH_ORDER)
+) + _LEG_GROUPS
+"""The groups of `search_bones` (`FitConfig.split_tail_search` off): the tail's three angles on one
+grid (6 x 5 x 8 = 240 poses a frame), then each leg's hip and knee (7 x 5)."""
+SPLIT_TAIL_BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = (
+    ("tail", ((TAIL_BASE, 0, _TAIL_FLEX), (TAIL_TIP, 0, _TAIL_TIP_FLEX))),
+    ("tail_side", ((TAIL_BASE, 1, (0.0,) + _TAIL_SIDE),)),
+) + _LEG_GROUPS
+"""The groups with `FitConfig.split_tail_search`: the tail's two flexions (6 x 8), then its side
+angle (5) given them: 53 poses a frame instead of 240 (the tail is 1 of the 20 landmarks and was
+a quarter of the fit's time)."""
+
+
+def bone_search_groups(split_tail: bool):
+    """`SPLIT_TAIL_BONE_SEARCH_GROUPS` or `BONE_SEARCH_GROUPS`."""
+    return SPLIT_TAIL_BONE_SEARCH_GROUPS if split_tail else BONE_SEARCH_GROUPS
 _SEARCH_SPP = 1  # ranking candidates needs no smooth image
 
 
@@ -137,12 +152,12 @@ def _choose_per_frame(ctx: FitContext, model: ClipModel, candidates: torch.Tenso
 
 @torch.no_grad()
 def search_bones(ctx: FitContext, model: ClipModel, targets: Targets, seed: int) -> dict:
-    """Per group of `BONE_SEARCH_GROUPS` in turn, score every grid combination of the group's
+    """Per group of `bone_search_groups` (`FitConfig.split_tail_search`) in turn, score every grid combination of the group's
     angles in every frame (the current pose competes too) and choose one per frame over the
     clip (`smooth_choice`). Returns, per group, how many frames changed."""
     frames = model.articulation.shape[0]
     changed = {}
-    for name, entries in BONE_SEARCH_GROUPS:
+    for name, entries in bone_search_groups(ctx.cfg.split_tail_search):
         angles = model.to_angles(model.articulation.detach())  # [T, 20, 3]
         candidates, combos = grid_candidates(model, entries)
         costs = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
@@ -171,7 +186,8 @@ _BACK_MIDDLE_BONE = BACK_ROOT  # its first joint is the back's middle (the root 
 def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, hanging_drop: float = HANGING_TAIL_DROP) -> dict:
     """Move the tail bone's rest pivot (a clip-wide change of the rig) to the place, the heuristic
     joint or that joint moved by one of `TAIL_ROOT_OFFSETS`, whose best per-frame tail angles
-    give the lowest clip loss, if that beats the current rig as it is (a hanging tail's
+    (flexion and side; flexion alone with `FitConfig.split_tail_search`: the bone search that
+    follows searches the side) give the lowest clip loss, if that beats the current rig as it is (a hanging tail's
     heuristic pivot does not compete: the tail bone's end more than `hanging_drop` below the
     back's middle, see `HANGING_TAIL_DROP`). Returns the chosen offset from the heuristic joint
     (None: kept) and the losses."""
@@ -183,7 +199,8 @@ def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     back_height = float(skeleton.joints[int(skeleton.bones[_BACK_MIDDLE_BONE][0]), 1])
     hanging = back_height - float(skeleton.joints[int(skeleton.bones[TAIL_BONE][1]), 1]) > hanging_drop
     current = model.articulation.detach()
-    candidates, _ = grid_candidates(model, ((TAIL_BONE, 0, _TAIL_TIP_FLEX), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE)))  # [1 + C, T, 20, 3]
+    grid = ((TAIL_BONE, 0, _TAIL_TIP_FLEX),) if ctx.cfg.split_tail_search else ((TAIL_BONE, 0, _TAIL_TIP_FLEX), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE))
+    candidates, _ = grid_candidates(model, grid)  # [1 + C, T, 20, 3]
     kept = float(frame_costs(ctx, model, targets, seed, current[None], spp=_SEARCH_SPP).sum())
     at_heuristic = torch.allclose(base[joint], heuristic, atol=1e-6)
     best = (math.inf if hanging and at_heuristic else kept, None, None)
