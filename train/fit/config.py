@@ -80,6 +80,14 @@ class FitConfig:
     """Search the tail's two flexions and then its side angle (`SPLIT_TAIL_BONE_SEARCH_GROUPS`: 53
     poses a frame) instead of all three on one grid (240), and the tail pivot's places with the
     flexion alone (8 poses a place instead of 40)."""
+    tail_strand: bool = False
+    """For a hanging tail (`rig.tail.is_hanging_tail`), find the tail's strand on the mesh, pivot the
+    tail bone where it leaves the body and bind the strand to it alone (`rig.tail`): with the
+    heuristic rig the tail bone lies inside the thigh and turning it bends the rump."""
+    tail_max_angle_deg: float | None = None
+    """Range of the tail bone's flexion in the constraint map; the grid searches extend the tail's grid to it
+    (steps of 25 degrees past 85). A hanging tail's strand turns by more than 90 degrees to stream out behind
+    a galloping horse. None: `max_angle_deg`."""
     tail_root_search: bool = True
     """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
     the rig, see `searches.TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower
@@ -166,8 +174,10 @@ class FitConfig:
             raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
         if self.search_faces is not None and int(self.search_faces) < 100:
             raise InputError(f"fit: search_faces must be None or >= 100, got {self.search_faces}")
-        if not 0.0 < self.max_angle_deg < 180.0:
-            raise InputError(f"fit: max_angle_deg must be in (0, 180), got {self.max_angle_deg}")
+        for name in ("max_angle_deg", "tail_max_angle_deg"):
+            value = getattr(self, name)
+            if value is not None and not 0.0 < value < 180.0:
+                raise InputError(f"fit: {name} must be in (0, 180), got {value}")
         if self.shading not in SHADINGS:
             raise InputError(f"fit: shading must be one of {SHADINGS}, got {self.shading!r}")
         if self.shading == "pbr":

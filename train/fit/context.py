@@ -78,12 +78,19 @@ class FitContext:
     w2c: torch.Tensor = field(init=False)  # [4, 4] float32
     search_vertices: torch.Tensor | None = field(init=False)  # [V'] indices into `rest` of the search mesh (None: the fit mesh)
     search_faces: torch.Tensor | None = field(init=False)  # [F', 3] the search mesh's faces, indexing `search_vertices`
+    tail_strand: object = field(init=False)  # `rig.tail.TailStrand` of a hanging tail (`FitConfig.tail_strand`), else None
 
     def __post_init__(self) -> None:
         self.rest = self.instance.rest_vertices
         self.faces = torch.as_tensor(self.instance.mesh.faces)
         self.w2c = torch.tensor(self.world_to_camera, dtype=torch.float32)
         self.search_vertices, self.search_faces = search_mesh(self.rest, self.faces, self.cfg.search_faces)
+        self.tail_strand = None
+        if self.cfg.tail_strand:
+            from ponymitsuba.rig.tail import find_tail_strand, is_hanging_tail
+
+            if is_hanging_tail(self.instance.skeleton):
+                self.tail_strand = find_tail_strand(self.rest.detach().numpy(), self.faces.numpy())
 
     @property
     def shade(self) -> bool:

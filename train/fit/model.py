@@ -15,17 +15,27 @@ class ClipModel(torch.nn.Module):
     through the constraint map); per clip the rig refinement, the proportions, light and albedo,
     and (`roughness` given: the "pbr" fit with the principled BSDF) the BSDF's roughness."""
 
-    def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0, roughness: float | None = None):
+    def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0, roughness: float | None = None,
+                 tail_strand=None, tail_max_angle_deg: float | None = None):
         from ponymitsuba.rig.refine import RigRefinement
+        from ponymitsuba.rig.skeleton import TAIL_TIP
 
         super().__init__()
         self.instance = instance
         self.max_angle_deg = float(max_angle_deg)
+        self.tail_max_angle_deg = self.max_angle_deg if tail_max_angle_deg is None else float(tail_max_angle_deg)
+        self.range_factor = torch.ones(instance.skeleton.num_bones, 3)  # [20, 3] of the constraint map's range
+        self.range_factor[TAIL_TIP, 0] = self.tail_max_angle_deg / self.max_angle_deg
         self.root_rotation = torch.nn.Parameter(torch.zeros(frames, 3))  # axis-angle
         self.root_translation = torch.nn.Parameter(torch.zeros(frames, 3))
         self.articulation = torch.nn.Parameter(torch.zeros(frames, instance.skeleton.num_bones, 3))  # raw, constraint map
         self.rig = RigRefinement(instance.skeleton, mode="public", learn_temperature=refine)
         self.rig.joint_offsets.requires_grad_(refine)
+        self.tail_strand = None  # bool [V]: the fit mesh's vertices bound to the tail bone alone (`rig.tail`)
+        if tail_strand is not None:  # a `rig.tail.TailStrand`: the tail bone pivots where the strand leaves the body
+            self.tail_strand = torch.zeros(len(instance.rest_vertices), dtype=torch.bool)
+            self.tail_strand[torch.as_tensor(tail_strand.vertices)] = True
+            self.rig.base_joints[int(instance.skeleton.bones[TAIL_TIP][0])] = torch.as_tensor(tail_strand.attachment, dtype=self.rig.base_joints.dtype)
         self.log_scale = torch.nn.Parameter(torch.zeros(3), requires_grad=proportions)
         self.light_direction = torch.nn.Parameter(torch.tensor([0.3, 0.8, 0.5]))  # towards the light, world
         self.light_raw = torch.nn.Parameter(torch.tensor([0.0, 0.0]))  # ambient, diffuse before their range maps
@@ -36,16 +46,17 @@ class ClipModel(torch.nn.Module):
             self.roughness_raw = torch.nn.Parameter(torch.tensor(math.log(r / (1.0 - r))))
 
     def to_angles(self, raw: torch.Tensor) -> torch.Tensor:
-        """Raw articulation [..., 20, 3] -> Euler angles through the constraint map (this fit's range)."""
+        """Raw articulation [..., 20, 3] -> Euler angles through the constraint map (this fit's range; the tail
+        bone's flexion `tail_max_angle_deg`)."""
         from ponymitsuba.rig.rotations import constrain_articulation
 
-        return constrain_articulation(raw, max_angle_deg=self.max_angle_deg)
+        return constrain_articulation(raw, max_angle_deg=self.max_angle_deg) * self.range_factor
 
     def to_raw(self, angles: torch.Tensor) -> torch.Tensor:
         """Inverse of `to_angles` (angles clipped just inside the range)."""
         from ponymitsuba.rig.rotations import unconstrain_articulation
 
-        return unconstrain_articulation(angles, max_angle_deg=self.max_angle_deg)
+        return unconstrain_articulation(angles / self.range_factor, max_angle_deg=self.max_angle_deg)
 
     def rotations(self) -> torch.Tensor:
         return self.to_angles(self.articulation)
@@ -68,13 +79,21 @@ class ClipModel(torch.nn.Module):
     def albedo(self) -> torch.Tensor:
         return torch.sigmoid(self.albedo_raw)
 
+    def weights(self, rest: torch.Tensor) -> torch.Tensor:
+        """Skinning weights [V, B] of the fit mesh's rest vertices `rest` [V, 3]: the refined rig's, with the
+        tail strand (where there is one) bound to the tail bone alone."""
+        from ponymitsuba.rig.tail import strand_weights
+
+        weights = self.rig.weights(rest)
+        return weights if self.tail_strand is None else strand_weights(weights, self.tail_strand)
+
     def vertices(self, rest: torch.Tensor, weights: torch.Tensor | None = None, rotations: torch.Tensor | None = None) -> torch.Tensor:
-        """Posed vertices [T, V, 3] of `rest` [V, 3] (weights [V, B] default: the rig's, of `rest`)."""
+        """Posed vertices [T, V, 3] of `rest` [V, 3] (weights [V, B] default: `weights(rest)`, `rest` the fit mesh's)."""
         from ponymitsuba.rig.skinning import pose
 
         scale = self.log_scale.exp()
         if weights is None:
-            weights = self.rig.weights(rest)
+            weights = self.weights(rest)
         rotations = self.rotations() if rotations is None else rotations
         return pose(rest * scale, self.instance.skeleton, rotations, self.root_rotation, self.root_translation,
                     weights=weights, joints=self.rig.joints() * scale, root_format="axis_angle")

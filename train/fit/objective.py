@@ -79,7 +79,7 @@ def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, 
     """Image loss [C, T] of every frame of the clip posed with each raw articulation of `candidates` [C, T, 20, 3],
     rendered on the search mesh (`FitConfig.search_faces`) where there is one."""
     frames = candidates.shape[1]
-    weights = model.rig.weights(ctx.rest)
+    weights = model.weights(ctx.rest)
     costs = []
     for start in range(0, len(candidates), chunk):
         raw = candidates[start : start + chunk]

@@ -60,7 +60,7 @@ def write_outputs(out: Path, data, ctx: FitContext, sequence, indices, frames, m
     K_crop = camera.intrinsics
     with torch.no_grad():
         rotations = model.rotations()
-        weights_input = instance.clean.transfer_to_input(model.rig.weights(instance.rest_vertices))
+        weights_input = instance.clean.transfer_to_input(model.weights(instance.rest_vertices))
         rest_input = torch.as_tensor(instance.similarity.apply(instance.input_mesh.vertices), dtype=torch.float32)
         posed_input = model.vertices(rest_input, weights=weights_input, rotations=rotations)
     records, pictures = [], []

@@ -26,6 +26,7 @@ from ponymitsuba.rig.skeleton import (
     mid_bone,
     top_bone,
 )
+from ponymitsuba.rig.tail import HANGING_TAIL_DROP, is_hanging_tail
 from ponymitsuba.train.fit.context import FitContext, Targets
 from ponymitsuba.train.fit.model import ClipModel
 from ponymitsuba.train.fit.objective import frame_costs
@@ -83,7 +84,7 @@ def swap_legs_where_better(ctx: FitContext, model: ClipModel, targets: Targets, 
 # Each group is searched on a grid with every other bone held fixed; a group lists
 # (bone, axis, angles): axis 0 flexion, 1 side (see `constrain_articulation`).
 _TAIL_FLEX = (-50.0, -30.0, -10.0, 10.0, 30.0, 50.0)
-_TAIL_TIP_FLEX = (-85.0, -60.0, -35.0, -10.0, 10.0, 35.0, 60.0, 85.0)  # clipped to the fit's range
+_TAIL_TIP_FLEX = (-85.0, -60.0, -35.0, -10.0, 10.0, 35.0, 60.0, 85.0)  # clipped to the fit's range; widened by `tail_tip_grid`
 _TAIL_SIDE = (-40.0, -15.0, 15.0, 40.0)
 _HIP_GRID = (-50.0, -35.0, -20.0, -5.0, 10.0, 25.0, 40.0)
 _KNEE_GRID = (-50.0, -25.0, 0.0, 25.0, 50.0)
@@ -103,9 +104,22 @@ angle (5) given them: 53 poses a frame instead of 240 (the tail is 1 of the 20 l
 a quarter of the fit's time)."""
 
 
-def bone_search_groups(split_tail: bool):
-    """`SPLIT_TAIL_BONE_SEARCH_GROUPS` or `BONE_SEARCH_GROUPS`."""
-    return SPLIT_TAIL_BONE_SEARCH_GROUPS if split_tail else BONE_SEARCH_GROUPS
+def tail_tip_grid(range_deg: float) -> tuple[float, ...]:
+    """The tail bone's flexion grid (degrees) for a flexion range of `range_deg`: `_TAIL_TIP_FLEX`, and past
+    85 degrees steps of 25 up to 5 short of the range."""
+    wider = tuple(float(a) for a in np.arange(110.0, range_deg - 5.0 + 1e-6, 25.0))
+    return tuple(-a for a in reversed(wider)) + _TAIL_TIP_FLEX + wider
+
+
+def _with_tail_tip_grid(groups, grid: tuple[float, ...]):
+    if grid == _TAIL_TIP_FLEX:
+        return groups
+    return tuple((name, tuple((bone, axis, grid if (bone, axis) == (TAIL_TIP, 0) else angles) for bone, axis, angles in entries)) for name, entries in groups)
+
+
+def bone_search_groups(split_tail: bool, tail_range_deg: float = 90.0):
+    """`SPLIT_TAIL_BONE_SEARCH_GROUPS` or `BONE_SEARCH_GROUPS`, the tail bone's flexion on `tail_tip_grid(tail_range_deg)`."""
+    return _with_tail_tip_grid(SPLIT_TAIL_BONE_SEARCH_GROUPS if split_tail else BONE_SEARCH_GROUPS, tail_tip_grid(tail_range_deg))
 _SEARCH_SPP = 1  # ranking candidates needs no smooth image
 
 
@@ -157,7 +171,7 @@ def search_bones(ctx: FitContext, model: ClipModel, targets: Targets, seed: int)
     clip (`smooth_choice`). Returns, per group, how many frames changed."""
     frames = model.articulation.shape[0]
     changed = {}
-    for name, entries in bone_search_groups(ctx.cfg.split_tail_search):
+    for name, entries in bone_search_groups(ctx.cfg.split_tail_search, model.tail_max_angle_deg):
         angles = model.to_angles(model.articulation.detach())  # [T, 20, 3]
         candidates, combos = grid_candidates(model, entries)
         costs = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
@@ -175,11 +189,6 @@ def search_bones(ctx: FitContext, model: ClipModel, targets: Targets, seed: int)
 # +y up, -z back), each tried with a grid of the last bone's angles.
 TAIL_BONE = TAIL_TIP
 TAIL_ROOT_OFFSETS = tuple((0.0, dy, dz) for dy in (0.15, 0.3, 0.45) for dz in (0.0, -0.1))
-# A rear-most point this far (rest units; the longest side is 2) below the back's middle
-# joint is the tip of a hanging tail: the pivot must move, so the heuristic one does not compete
-# (measured: docs/experiments/2026-12-17-fit-package.md).
-HANGING_TAIL_DROP = 0.4
-_BACK_MIDDLE_BONE = BACK_ROOT  # its first joint is the back's middle (the root joint)
 
 
 @torch.no_grad()
@@ -196,10 +205,10 @@ def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     joint = int(skeleton.bones[TAIL_BONE][0])
     base = model.rig.base_joints.clone()
     heuristic = skeleton.joints[joint].to(base.dtype)
-    back_height = float(skeleton.joints[int(skeleton.bones[_BACK_MIDDLE_BONE][0]), 1])
-    hanging = back_height - float(skeleton.joints[int(skeleton.bones[TAIL_BONE][1]), 1]) > hanging_drop
+    hanging = is_hanging_tail(skeleton, hanging_drop)  # the pivot must move (docs/experiments/2026-12-17-fit-package.md)
     current = model.articulation.detach()
-    grid = ((TAIL_BONE, 0, _TAIL_TIP_FLEX),) if ctx.cfg.split_tail_search else ((TAIL_BONE, 0, _TAIL_TIP_FLEX), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE))
+    flex = tail_tip_grid(model.tail_max_angle_deg)
+    grid = ((TAIL_BONE, 0, flex),) if ctx.cfg.split_tail_search else ((TAIL_BONE, 0, flex), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE))
     candidates, _ = grid_candidates(model, grid)  # [1 + C, T, 20, 3]
     kept = float(frame_costs(ctx, model, targets, seed, current[None], spp=_SEARCH_SPP).sum())
     at_heuristic = torch.allclose(base[joint], heuristic, atol=1e-6)

@@ -1,0 +1,90 @@
+"""A hanging tail as a strand of its own: which vertices it is, where it leaves the body, and
+skinning weights that move it with the tail bone alone.
+
+The heuristic skeleton runs the back half of its spine straight from the body's centre to the
+mesh's rear-most point. For a tail that hangs down behind the thighs that point is the tail's
+tip, so the last spine bone (the tail bone) lies inside the thigh, and distance-based skinning
+shares the strand's vertices with the rump and the hind legs: turning the tail bone then bends
+the rump, and the fit keeps the tail hidden behind the thigh however the target's tail streams
+out (the benchmark's horse clips, docs/experiments/2026-12-17-fit-speed-tail.md). Here the strand
+is found on the mesh (a protrusion grown from the tip while it stays thin), the tail bone pivots
+where it leaves the body, and only the strand follows it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ponymitsuba.rig.skeleton import BACK_ROOT, TAIL_TIP
+
+HANGING_TAIL_DROP = 0.4
+"""A tail bone whose end lies this far (rest units; the longest side is 2) below the back's middle
+joint is taken for the tip of a hanging tail."""
+
+
+def is_hanging_tail(skeleton, drop: float = HANGING_TAIL_DROP) -> bool:
+    """Whether `skeleton`'s tail bone ends more than `drop` below the back's middle (the root joint)."""
+    back_height = float(skeleton.joints[int(skeleton.bones[BACK_ROOT][0]), 1])
+    return back_height - float(skeleton.joints[int(skeleton.bones[TAIL_TIP][1]), 1]) > drop
+
+
+@dataclass
+class TailStrand:
+    """The vertices of a hanging tail and the place the tail bone pivots about."""
+
+    vertices: np.ndarray  # [S] indices into the rest vertices
+    attachment: np.ndarray  # [3] rest position where the strand leaves the body (the tail bone's pivot)
+
+
+def find_tail_strand(vertices: np.ndarray, faces: np.ndarray, band: float = 0.06, widen: float = 2.0, min_rings: int = 5) -> TailStrand | None:
+    """The thin protrusion that ends at the rear-most vertex (the tail's tip), or None.
+
+    Geodesic distance from the tip (Dijkstra over the edges) orders the vertices; the ring of
+    vertices within `band` below a distance d is a cross-section of the strand while the strand
+    lasts. Walking d up in steps of band / 1.5, the front has spread over the body at the first
+    ring whose radius (largest distance from its centroid) exceeds `widen` times the median ring
+    before it (after `min_rings`: the tip's cap grows at first). The strand then ends at the last
+    ring before it no wider than 1.25 times the strand's median ring (the front widens over a few
+    rings as it crosses onto the body); it is every vertex nearer than that ring, and the
+    attachment is that ring's centroid. None when the front never spreads (no protrusion).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    lengths = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    graph = coo_matrix((np.r_[lengths, lengths], (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(len(v), len(v))).tocsr()
+    tip = int(np.argmin(v[:, 2]))  # the rear-most vertex (+z is forward)
+    distance = dijkstra(graph, indices=tip)
+    reach = float(distance[np.isfinite(distance)].max())
+    rings = []  # (d, radius, centre)
+    d = band
+    while d < reach:
+        ring = (distance > d - band) & (distance <= d)
+        if ring.any():
+            centre = v[ring].mean(0)
+            radius = float(np.linalg.norm(v[ring] - centre, axis=1).max())
+            if len(rings) >= min_rings and radius > widen * float(np.median([r for _, r, _ in rings])):
+                typical = 1.25 * float(np.median([r for _, r, _ in rings]))
+                end = next(k for k in range(len(rings) - 1, -1, -1) if rings[k][1] <= typical)
+                end_d, _, attachment = rings[end]
+                return TailStrand(np.nonzero(distance <= end_d - band / 1.5)[0], attachment)
+            rings.append((d, radius, centre))
+        d += band / 1.5
+    return None
+
+
+def strand_weights(weights: torch.Tensor, strand: torch.Tensor, bone: int = TAIL_TIP) -> torch.Tensor:
+    """Skinning weights [V, B] with the strand's vertices (bool [V]) bound to `bone` alone and every
+    other vertex's share of `bone` given to its other bones (rows renormalised)."""
+    others = weights.clone()
+    others[:, bone] = 0.0
+    others = others / others.sum(-1, keepdim=True).clamp_min(1e-12)
+    rigid = torch.zeros_like(weights)
+    rigid[:, bone] = 1.0
+    return torch.where(strand[:, None], rigid, others)
