@@ -74,3 +74,17 @@ def test_the_tail_range_widens_the_tail_bone_flexion_only():
     some[:, TAIL_TIP + 1 :, :] = 0.2  # other bones inside 90
     some[:, :TAIL_TIP, :] = -0.3
     torch.testing.assert_close(model.to_angles(model.to_raw(some))[:, TAIL_TIP], some[:, TAIL_TIP], atol=1e-4, rtol=0)
+
+
+def test_the_fits_tail_range_follows_the_strand_unless_given():
+    from ponymitsuba.instance import prepare_instance
+    from ponymitsuba.rig.tail import TailStrand
+    from ponymitsuba.train.fit import FitConfig, FitContext
+    from ponymitsuba.train.fit.config import STRAND_MAX_ANGLE_DEG
+
+    instance = prepare_instance("builtin:0", skinning="public")
+    assert FitContext(FitConfig(tail_strand=True), instance, 25.0).tail_max_angle_deg == FitConfig().max_angle_deg  # no hanging tail
+    assert FitContext(FitConfig(tail_max_angle_deg=120.0), instance, 25.0).tail_max_angle_deg == 120.0
+    with_strand = FitContext(FitConfig(), instance, 25.0)
+    with_strand.tail_strand = TailStrand(np.arange(3), np.zeros(3))
+    assert with_strand.tail_max_angle_deg == STRAND_MAX_ANGLE_DEG

@@ -11,6 +11,8 @@ from ponymitsuba.errors import InputError
 from ponymitsuba.scenes.pbr import PbrOptions
 
 SHADINGS = ("shading", "pbr")
+STRAND_MAX_ANGLE_DEG = 150.0
+"""The tail bone's flexion range of a fit that binds a hanging tail's strand (`FitConfig.tail_max_angle_deg` None)."""
 
 
 @dataclass
@@ -86,8 +88,8 @@ class FitConfig:
     heuristic rig the tail bone lies inside the thigh and turning it bends the rump."""
     tail_max_angle_deg: float | None = None
     """Range of the tail bone's flexion in the constraint map; the grid searches extend the tail's grid to it
-    (steps of 25 degrees past 85). A hanging tail's strand turns by more than 90 degrees to stream out behind
-    a galloping horse. None: `max_angle_deg`."""
+    (steps of 25 degrees past 85). None: `STRAND_MAX_ANGLE_DEG` where a hanging tail's strand is bound
+    (`tail_strand`: it turns by 100-145 degrees to stream out behind a gallop), else `max_angle_deg`."""
     tail_root_search: bool = True
     """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
     the rig, see `searches.TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower

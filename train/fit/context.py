@@ -93,6 +93,15 @@ class FitContext:
                 self.tail_strand = find_tail_strand(self.rest.detach().numpy(), self.faces.numpy())
 
     @property
+    def tail_max_angle_deg(self) -> float:
+        """The tail bone's flexion range of this fit (`FitConfig.tail_max_angle_deg`)."""
+        from ponymitsuba.train.fit.config import STRAND_MAX_ANGLE_DEG
+
+        if self.cfg.tail_max_angle_deg is not None:
+            return float(self.cfg.tail_max_angle_deg)
+        return STRAND_MAX_ANGLE_DEG if self.tail_strand is not None else float(self.cfg.max_angle_deg)
+
+    @property
     def shade(self) -> bool:
         """Whether the fit's articulated stages and searches render colour (an RGB loss is on)."""
         return self.cfg.rgb_weight > 0
