@@ -58,6 +58,8 @@ def test_strand_weights_bind_the_strand_to_the_tail_bone_alone():
     others = weights[2:].clone()
     others[:, TAIL_TIP] = 0
     torch.testing.assert_close(bound[2:], others / others.sum(-1, keepdim=True))
+    only_tail = torch.nn.functional.one_hot(torch.tensor([TAIL_TIP]), 20).float()  # outside the strand, nothing else to give it to
+    torch.testing.assert_close(strand_weights(only_tail, torch.tensor([False])), only_tail)
 
 
 def test_the_tail_range_widens_the_tail_bone_flexion_only():

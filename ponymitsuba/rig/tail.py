@@ -81,10 +81,12 @@ def find_tail_strand(vertices: np.ndarray, faces: np.ndarray, band: float = 0.06
 
 def strand_weights(weights: torch.Tensor, strand: torch.Tensor, bone: int = TAIL_TIP) -> torch.Tensor:
     """Skinning weights [V, B] with the strand's vertices (bool [V]) bound to `bone` alone and every
-    other vertex's share of `bone` given to its other bones (rows renormalised)."""
+    other vertex's share of `bone` given to its other bones (rows renormalised; a vertex with no
+    weight left on another bone keeps its row rather than collapse to the origin)."""
     others = weights.clone()
     others[:, bone] = 0.0
-    others = others / others.sum(-1, keepdim=True).clamp_min(1e-12)
+    left = others.sum(-1, keepdim=True)
+    others = torch.where(left > 1e-8, others / left.clamp_min(1e-8), weights)
     rigid = torch.zeros_like(weights)
     rigid[:, bone] = 1.0
     return torch.where(strand[:, None], rigid, others)
