@@ -112,14 +112,14 @@ def tail_tip_grid(range_deg: float) -> tuple[float, ...]:
 
 
 def _with_tail_tip_grid(groups, grid: tuple[float, ...]):
-    if grid == _TAIL_TIP_FLEX:
-        return groups
     return tuple((name, tuple((bone, axis, grid if (bone, axis) == (TAIL_TIP, 0) else angles) for bone, axis, angles in entries)) for name, entries in groups)
 
 
 def bone_search_groups(split_tail: bool, tail_range_deg: float = 90.0):
     """`SPLIT_TAIL_BONE_SEARCH_GROUPS` or `BONE_SEARCH_GROUPS`, the tail bone's flexion on `tail_tip_grid(tail_range_deg)`."""
     return _with_tail_tip_grid(SPLIT_TAIL_BONE_SEARCH_GROUPS if split_tail else BONE_SEARCH_GROUPS, tail_tip_grid(tail_range_deg))
+
+
 _SEARCH_SPP = 1  # ranking candidates needs no smooth image
 
 
