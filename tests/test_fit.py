@@ -339,6 +339,40 @@ def test_a_hanging_tail_always_leaves_the_heuristic_pivot():
     assert back["offset"] == (0.0, 0.0, 0.0), back  # the target's own pivot wins once it may compete
 
 
+def test_with_a_tail_strand_the_tail_search_keeps_the_attachment_and_finds_the_flexion():
+    """A strand bound to the tail bone (its vertices those the tail bone skins a fifth or more, attached at
+    the heuristic pivot), the target's tail flexed 35 degrees about that pivot: the search keeps
+    the pivot (a moved pivot would turn the strand about a point off its root) and finds the
+    flexion there."""
+    import math
+
+    import torch
+
+    from ponymitsuba.rig.tail import TailStrand
+    from ponymitsuba.train.fit import TAIL_BONE, ClipModel, search_tail_root
+
+    resolution, frames = 96, 2
+    ctx, plain = _side_view(FitConfig(rgb_weight=0.0, split_tail_search=True), resolution, frames)
+    joint = int(ctx.instance.skeleton.bones[TAIL_BONE][0])
+    owned = plain.weights(ctx.rest)[:, TAIL_BONE] > 0.2
+    strand = TailStrand(np.flatnonzero(owned.numpy()), plain.rig.base_joints[joint].numpy().copy())
+    model = ClipModel(ctx.instance, frames, refine=False, proportions=False, max_angle_deg=ctx.cfg.max_angle_deg, tail_strand=strand)
+    with torch.no_grad():
+        model.root_rotation.copy_(plain.root_rotation)
+        truth = model.to_angles(model.articulation.detach()).clone()
+        truth[:, TAIL_BONE, 0] = math.radians(35.0)  # on the search grid
+    targets = _mask_targets(_target_alpha(ctx, model, truth, resolution))
+    pivot = model.rig.base_joints[joint].clone()
+
+    found = search_tail_root(ctx, model, targets, seed=3)
+
+    assert int(owned.sum()) > 0 and found["strand"] and found["angles_moved"], found
+    assert found["offset"] is None and found["loss"] < found["kept_loss"], found
+    torch.testing.assert_close(model.rig.base_joints[joint], pivot)
+    flexion = np.degrees(model.to_angles(model.articulation.detach())[:, TAIL_BONE].numpy())
+    np.testing.assert_allclose(flexion[:, 0], 35.0, atol=0.5, err_msg=str(flexion))
+
+
 def test_smooth_choice_against_brute_force():
     import itertools
 

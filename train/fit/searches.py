@@ -198,8 +198,9 @@ def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     (flexion and side; flexion alone with `FitConfig.split_tail_search`: the bone search that
     follows searches the side) give the lowest clip loss, if that beats the current rig as it is (a hanging tail's
     heuristic pivot does not compete: the tail bone's end more than `hanging_drop` below the
-    back's middle, see `HANGING_TAIL_DROP`). Returns the chosen offset from the heuristic joint
-    (None: kept) and the losses."""
+    back's middle, see `HANGING_TAIL_DROP`). With a tail strand bound (`FitConfig.tail_strand`) the
+    pivot stays at the strand's attachment and only the per-frame flexions are searched there.
+    Returns the chosen offset from the heuristic joint (None: kept) and the losses."""
     frames = model.articulation.shape[0]
     skeleton = model.instance.skeleton
     joint = int(skeleton.bones[TAIL_BONE][0])
@@ -211,6 +212,15 @@ def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     grid = ((TAIL_BONE, 0, flex),) if ctx.cfg.split_tail_search else ((TAIL_BONE, 0, flex), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE))
     candidates, _ = grid_candidates(model, grid)  # [1 + C, T, 20, 3]
     kept = float(frame_costs(ctx, model, targets, seed, current[None], spp=_SEARCH_SPP).sum())
+    if model.tail_strand is not None:
+        # The strand's attachment is where the tail leaves the body, measured on the mesh: a pivot
+        # elsewhere turns the strand about a point off its root. Only the flexions are searched there.
+        costs, choice = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP).min(0)
+        moved = float(costs.sum()) < kept
+        if moved:
+            model.articulation.copy_(candidates[choice, torch.arange(frames)])
+        return {"offset": None, "loss": min(float(costs.sum()), kept) / frames, "kept_loss": kept / frames,
+                "hanging_tail": hanging, "strand": True, "angles_moved": moved}
     at_heuristic = torch.allclose(base[joint], heuristic, atol=1e-6)
     best = (math.inf if hanging and at_heuristic else kept, None, None)
     for offset in ((0.0, 0.0, 0.0),) + TAIL_ROOT_OFFSETS:
