@@ -93,7 +93,8 @@ class FitConfig:
     tail_root_search: bool = True
     """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
     the rig, see `searches.TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower
-    the loss."""
+    the loss; with a tail strand bound (`tail_strand`) the pivot stays where the strand leaves the
+    body and only the tail's flexions are searched there."""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     polish_steps: int = 0
