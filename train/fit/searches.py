@@ -211,16 +211,19 @@ def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     flex = tail_tip_grid(model.tail_max_angle_deg)
     grid = ((TAIL_BONE, 0, flex),) if ctx.cfg.split_tail_search else ((TAIL_BONE, 0, flex), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE))
     candidates, _ = grid_candidates(model, grid)  # [1 + C, T, 20, 3]
-    kept = float(frame_costs(ctx, model, targets, seed, current[None], spp=_SEARCH_SPP).sum())
     if model.tail_strand is not None:
         # The strand's attachment is where the tail leaves the body, measured on the mesh: a pivot
-        # elsewhere turns the strand about a point off its root. Only the flexions are searched there.
-        costs, choice = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP).min(0)
-        moved = float(costs.sum()) < kept
+        # elsewhere turns the strand about a point off its root. Only the flexions are searched there;
+        # the candidates' first row is the current pose, so its cost is the one kept.
+        all_costs = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
+        costs, choice = all_costs.min(0)
+        kept, best = float(all_costs[0].sum()), float(costs.sum())
+        moved = best < kept
         if moved:
             model.articulation.copy_(candidates[choice, torch.arange(frames)])
-        return {"offset": None, "loss": min(float(costs.sum()), kept) / frames, "kept_loss": kept / frames,
+        return {"offset": None, "loss": best / frames, "kept_loss": kept / frames,
                 "hanging_tail": hanging, "strand": True, "angles_moved": moved}
+    kept = float(frame_costs(ctx, model, targets, seed, current[None], spp=_SEARCH_SPP).sum())
     at_heuristic = torch.allclose(base[joint], heuristic, atol=1e-6)
     best = (math.inf if hanging and at_heuristic else kept, None, None)
     for offset in ((0.0, 0.0, 0.0),) + TAIL_ROOT_OFFSETS:
