@@ -78,11 +78,11 @@ class FitConfig:
     search chooses them, over the whole clip by dynamic programming (`smooth_choice`); 0: each
     frame on its own. A part the frame's image cannot place (a leg behind another) then follows
     its neighbours."""
-    split_tail_search: bool = False
+    split_tail_search: bool = True
     """Search the tail's two flexions and then its side angle (`SPLIT_TAIL_BONE_SEARCH_GROUPS`: 53
     poses a frame) instead of all three on one grid (240), and the tail pivot's places with the
     flexion alone (8 poses a place instead of 40)."""
-    tail_strand: bool = False
+    tail_strand: bool = True
     """For a hanging tail (`rig.tail.is_hanging_tail`), find the tail's strand on the mesh, pivot the
     tail bone where it leaves the body and bind the strand to it alone (`rig.tail`): with the
     heuristic rig the tail bone lies inside the thigh and turning it bends the rump."""
