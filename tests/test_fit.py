@@ -78,6 +78,40 @@ def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fi
     assert runs.count((3, 48)) == (2 if finish else 1)  # fine stages (the only runs of 3 steps at 48 px)
 
 
+def test_the_fine_race_finishes_only_the_finalist_with_the_lowest_loss_after_it(fitted, tmp_path, monkeypatch):
+    """`fine_race_steps`: every finalist gets that many fine steps and is scored; only the lowest
+    loss goes on with its own Adam (its moments kept) for the rest of the fine stage. With
+    `fine_score_every` each finalist's scores along the way are logged."""
+    import torch
+
+    from ponymitsuba.train.fit import Optimiser, run_length
+
+    root, mesh, _ = fitted
+    runs = []
+    run = Optimiser.run
+
+    def recording(self, model, params, steps, targets, *args, **kwargs):
+        runs.append((steps, targets.resolution, id(params) if isinstance(params, torch.optim.Optimizer) else None))
+        return run(self, model, params, steps, targets, *args, **kwargs)
+
+    monkeypatch.setattr(Optimiser, "run", recording)
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
+                    coarse_steps=4, fine_steps=5, fine_race_steps=2, fine_score_every=1, coarse_candidates=2, bone_search=False, leg_swaps=False,
+                    tail_root_search=False, propagate_reach=0)
+    log = fit_clip(root / "clip", mesh, tmp_path / "race", cfg, show_progress=False)["search"]
+    fine = [r for r in runs if r[1] == 48]
+    assert [r[0] for r in fine] == [1, 1, 1, 1, 1, 1, 1]  # scored after each step: 2 finalists x 2, then the winner's 3
+    assert len({r[2] for r in fine[:2]}) == 1 and len({r[2] for r in fine[2:4]}) == 1 and fine[0][2] != fine[2][2]
+    losses = [f["loss"] for f in log["finalists"]]
+    assert log["finalist"] == int(np.argmin(losses)) and [f["fine_steps"] for f in log["finalists"]] == [2, 2]
+    winner = log["finalist"]
+    assert fine[4][2] == fine[2 * winner][2]  # the winner's own Adam goes on
+    assert [s["steps"] for s in log["fine_scores"][winner]] == [1, 2, 3, 4, 5] and [s["steps"] for s in log["fine_scores"][1 - winner]] == [1, 2]
+    assert log["fine_scores"][winner][1]["loss"] == pytest.approx(losses[winner])  # the race's score is the one logged at its end
+    assert run_length(cfg) == 2 * 2 + 2 * 2 + 2 * 4 + 2 * 2 + 3  # headings, candidates, coarse, the race, the winner's rest
+    assert sum(r[0] for r in runs) == run_length(cfg)
+
+
 def test_each_start_tries_its_best_library_motions_as_candidates(fitted, tmp_path):
     root, mesh, _ = fitted
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=2, candidates=1, candidate_steps=2, library_motions=2, coarse_candidates=1,

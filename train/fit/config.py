@@ -104,6 +104,14 @@ class FitConfig:
     """Run the fine stage (and polish) on every finalist and write the one with the lowest loss
     after it; off: only the finalist with the lowest loss at the end of the coarse stage gets
     it (the fine stage then runs once instead of `coarse_candidates` times)."""
+    fine_race_steps: int = 0
+    """With `finish_finalists`: every finalist gets this many fine steps, and only the one with the
+    lowest loss then finishes the fine stage (its Adam going on) and the polish; 0 (or at least
+    `fine_steps`): every finalist goes through the whole fine stage before the choice."""
+    fine_score_every: int = 0
+    """Score every finalist at the fine size every this many fine steps (and at the end) into the
+    fit log (metrics.json's `search.fine_scores`: how early the finalists' order settles, to choose
+    `fine_race_steps`); 0: off. Each score is one render without gradients."""
     lr: float = 0.03
     """Adam learning rate (radians / mesh units / raw values) of the search and the coarse stage."""
     fine_lr: float = 0.01
@@ -167,7 +175,8 @@ class FitConfig:
         for name in ("resolution", "coarse_resolution", "hypotheses", "restarts"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates", "propagate_reach"):
+        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates", "propagate_reach",
+                     "fine_race_steps", "fine_score_every"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
         for name in ("lr", "fine_lr"):

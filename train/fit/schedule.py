@@ -66,9 +66,10 @@ class Optimiser:
         self.ctx, self.bar = ctx, bar
         self.calls = 0
 
-    def run(self, model: ClipModel, params: list[dict], steps: int, targets: Targets, articulate: bool, shade: bool) -> float:
-        """`steps` Adam steps (a new Adam) on `params`; returns the mean loss of the last five."""
-        optimiser = torch.optim.Adam(params, lr=self.ctx.cfg.lr)
+    def run(self, model: ClipModel, params: list[dict] | torch.optim.Optimizer, steps: int, targets: Targets, articulate: bool, shade: bool) -> float:
+        """`steps` Adam steps on `params` (parameter groups: a new Adam; an optimiser: it goes on
+        with its moments); returns the mean loss of the last five."""
+        optimiser = params if isinstance(params, torch.optim.Optimizer) else torch.optim.Adam(params, lr=self.ctx.cfg.lr)
         losses = []
         for _ in range(steps):
             optimiser.zero_grad()
@@ -105,7 +106,37 @@ def search_widths(cfg: FitConfig) -> tuple[int, int, int]:
 def run_length(cfg: FitConfig) -> int:
     """Adam steps of one run of the schedule (the progress bar's unit)."""
     keep, per_heading, finalist_count = search_widths(cfg)
-    return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + (finalist_count if cfg.finish_finalists else 1) * (cfg.fine_steps + cfg.polish_steps)
+    raced = race_steps(cfg) if cfg.finish_finalists else 0
+    fine = finalist_count * raced + cfg.fine_steps - raced + cfg.polish_steps
+    return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + fine
+
+
+def race_steps(cfg: FitConfig) -> int:
+    """Fine steps every finalist gets before the choice (`FitConfig.fine_race_steps`; 0 there: the whole fine stage)."""
+    return cfg.fine_steps if cfg.fine_race_steps <= 0 else min(int(cfg.fine_race_steps), cfg.fine_steps)
+
+
+class FineStage:
+    """One finalist's fine stage at full resolution and `fine_lr`: its Adam (kept between the
+    race and the rest of the stage), the steps it has made and its scores along the way."""
+
+    def __init__(self, run: _Run, model: ClipModel):
+        self.run, self.model = run, model
+        self.optimiser = torch.optim.Adam(stage_params(model, True, run.ctx.shade, run.cfg, lr=run.cfg.fine_lr))
+        self.steps, self.scores = 0, []
+
+    def step(self, steps: int) -> None:
+        """`steps` more steps, the finalist scored every `fine_score_every` of them (the log's `fine_scores`)."""
+        cfg, ctx = self.run.cfg, self.run.ctx
+        end = self.steps + steps
+        every = cfg.fine_score_every if cfg.fine_score_every > 0 else end
+        while self.steps < end:
+            chunk = min(every - self.steps % every, end - self.steps)
+            self.run.steps.run(self.model, self.optimiser, chunk, ctx.fine, True, ctx.shade)
+            self.steps += chunk
+            if cfg.fine_score_every > 0 and (self.steps % every == 0 or self.steps == cfg.fine_steps):
+                self.scores.append({"steps": self.steps, "loss": score(ctx, self.model, run_seed(cfg, SeedStream.FINALIST_SCORE))})
+        self.run.clock.lap("fine")
 
 
 class _Run:
@@ -195,16 +226,14 @@ class _Run:
             if cfg.propagate_reach > 0:
                 moves["propagated"].append(self.search("propagate", searches.propagate_parts, candidate, ctx.fine, SeedStream.PROPAGATE))
 
-    def finish(self, candidate: ClipModel, moves: dict) -> None:
-        """The fine stage at full resolution, then the optional polish."""
+    def polish(self, candidate: ClipModel, moves: dict) -> None:
+        """The optional polish after the fine stage: a bone search at the fine size, then `polish_steps` steps."""
         cfg, ctx = self.cfg, self.ctx
-        params = stage_params(candidate, True, ctx.shade, cfg, lr=cfg.fine_lr)
-        self.steps.run(candidate, params, cfg.fine_steps, ctx.fine, True, ctx.shade)
-        self.clock.lap("fine")
         if cfg.polish_steps > 0:
             if cfg.bone_search:
                 moves["bone_search"].append(self.search("bone_search", searches.search_bones, candidate, ctx.fine, SeedStream.POLISH_BONE_SEARCH))
-            self.steps.run(candidate, params, cfg.polish_steps, ctx.fine, True, ctx.shade)  # the fine stage's groups (each run starts a new Adam)
+            params = stage_params(candidate, True, ctx.shade, cfg, lr=cfg.fine_lr)  # the fine stage's groups, a new Adam
+            self.steps.run(candidate, params, cfg.polish_steps, ctx.fine, True, ctx.shade)
             self.clock.lap("polish")
 
 
@@ -214,19 +243,25 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     torch.manual_seed(cfg.seed)
     run = _Run(ctx, bar)
     finished = []
+    raced_whole = cfg.finish_finalists and race_steps(cfg) == cfg.fine_steps  # every finalist finishes before the choice
     for rank, candidate in enumerate(run.finalists(run.headings())):
         moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": []}
         run.coarse(candidate, moves)
+        fine = FineStage(run, candidate)
         if cfg.finish_finalists:
-            run.finish(candidate, moves)
+            fine.step(race_steps(cfg))
+            if raced_whole:
+                run.polish(candidate, moves)
         loss = score(ctx, candidate, run_seed(cfg, SeedStream.FINALIST_SCORE))  # every finalist by the same render
-        finished.append((loss, rank, candidate, moves))
-        run.log["finalists"].append({"candidate_rank": rank, "loss": loss})
-    _, chosen, model, moves = min(finished, key=lambda item: item[:2])
-    if not cfg.finish_finalists:
-        run.finish(model, moves)
+        finished.append((loss, rank, candidate, moves, fine))
+        run.log["finalists"].append({"candidate_rank": rank, "loss": loss, "fine_steps": fine.steps})
+    _, chosen, model, moves, fine = min(finished, key=lambda item: item[:2])
+    if not raced_whole:  # the winner of the race (or, with finish_finalists off, of the coarse stage) goes on
+        fine.step(cfg.fine_steps - fine.steps)
+        run.polish(model, moves)
     run.log.update(moves)  # the searches' choices of the finalist that was written
     run.log["finalist"] = chosen
+    run.log["fine_scores"] = [entry[4].scores for entry in finished]  # per finalist (`fine_score_every`)
     return model, run.log
 
 
