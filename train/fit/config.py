@@ -31,11 +31,12 @@ class FitConfig:
     fit_faces: int | None = 5000
     """Decimate a larger instance mesh to about this many faces for fitting (the input mesh is
     still the one posed and written); None fits the cleaned mesh as it is."""
-    search_faces: int | None = None
+    search_faces: int | None = 1500
     """Score the discrete moves' candidates (gait library, leg exchanges, grid and tail-pivot
     searches, propagation: `frame_costs`) on the fit mesh decimated to about this many faces,
-    keeping a subset of its vertices, so that each candidate's scene builds faster; the Adam
-    stages, the finalists' scores and the outputs use the whole fit mesh. None: the fit mesh."""
+    keeping a subset of its vertices, so that each candidate's scene builds faster (Mitsuba
+    rebuilds the whole batch scene, about 1 us a triangle, for every chunk of candidates); the
+    Adam stages, the finalists' scores and the outputs use the whole fit mesh. None: the fit mesh."""
     hypotheses: int = 8
     """Initial yaws tried, evenly spaced over 360 degrees."""
     hypothesis_steps: int = 20
@@ -104,10 +105,12 @@ class FitConfig:
     """Run the fine stage (and polish) on every finalist and write the one with the lowest loss
     after it; off: only the finalist with the lowest loss at the end of the coarse stage gets
     it (the fine stage then runs once instead of `coarse_candidates` times)."""
-    fine_race_steps: int = 0
+    fine_race_steps: int = 40
     """With `finish_finalists`: every finalist gets this many fine steps, and only the one with the
     lowest loss then finishes the fine stage (its Adam going on) and the polish; 0 (or at least
-    `fine_steps`): every finalist goes through the whole fine stage before the choice."""
+    `fine_steps`): every finalist goes through the whole fine stage before the choice. The
+    finalists' order after the fine stage is the one that tells their basins apart, and it is
+    settled early in the stage (`fine_score_every` logs it)."""
     fine_score_every: int = 0
     """Score every finalist at the fine size every this many fine steps (and at the end) into the
     fit log (metrics.json's `search.fine_scores`: how early the finalists' order settles, to choose
