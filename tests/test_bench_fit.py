@@ -84,11 +84,15 @@ def test_a_fit_config_field_added_since_at_its_default_still_matches():
 
     wanted = json.loads(json.dumps({"clip": {"name": "walk"}, "frames": 10, "resolution": 256, "spp": 16, "fit_config": asdict(FitConfig())}))
     older = json.loads(json.dumps(wanted))
-    del older["fit_config"]["search_faces"]  # a marker written before the field existed
+    del older["fit_config"]["fine_score_every"]  # a marker written before the field existed
     assert bench_fit._same_fit(older, wanted)
     changed = json.loads(json.dumps(wanted))
-    changed["fit_config"]["search_faces"] = 1500
+    changed["fit_config"]["fine_score_every"] = 20
     assert not bench_fit._same_fit(older, changed)  # the new field away from its default: another fit
+    # a field whose default is not what the fit did before it existed (search_faces: the whole mesh)
+    del older["fit_config"]["search_faces"]
+    assert not bench_fit._same_fit(older, wanted)
+    assert bench_fit._same_fit(older, {**wanted, "fit_config": {**wanted["fit_config"], "search_faces": None}})
     assert not bench_fit._same_fit({**older, "frames": 5}, wanted)
     removed = json.loads(json.dumps(older))
     removed["fit_config"]["a_removed_move"] = True

@@ -197,10 +197,14 @@ BENCH_MARKER = "bench_fit.json"
 """Written into a clip's fit folder once its fit has finished: what it was fitted from (the resume check)."""
 
 
+BEHAVIOUR_BEFORE_THE_FIELD = {"search_faces": None, "fine_race_steps": 0}
+"""`FitConfig` fields whose default is not what the fit did before the field existed: the value that did."""
+
+
 def _same_fit(finished: dict | None, wanted: dict) -> bool:
     """Whether a finished fit's marker is the fit `wanted` describes. A `FitConfig` field the marker lacks (added
-    to the fit since) counts as the same when `wanted` has it at its default: new switches default to the old
-    behaviour, so a table measured before a field existed stays reusable."""
+    to the fit since) counts as the same when `wanted` has it at the value that behaves as the fit did before
+    the field existed (its default, or `BEHAVIOUR_BEFORE_THE_FIELD`), so a table measured before stays reusable."""
     from ponymitsuba.train.fit import FitConfig
 
     if finished is None or {k: v for k, v in finished.items() if k != "fit_config"} != {k: v for k, v in wanted.items() if k != "fit_config"}:
@@ -209,7 +213,8 @@ def _same_fit(finished: dict | None, wanted: dict) -> bool:
     old, new = finished.get("fit_config", {}), wanted["fit_config"]
     if set(old) - set(new):
         return False  # a field since removed: the old fit may have run a move that is gone
-    return all(old[k] == v if k in old else v == defaults.get(k) for k, v in new.items())
+    before = {**defaults, **BEHAVIOUR_BEFORE_THE_FIELD}
+    return all(old[k] == v if k in old else v == before.get(k) for k, v in new.items())
 
 
 def _finished_fit(fit_dir: Path) -> dict | None:

@@ -23,10 +23,12 @@ Schedule, and why:
    occlusion order and shading separate the twins);
 3. the `coarse_candidates` lowest-loss candidates' coarse fits (with the discrete moves
    halfway and at the end: tail pivot, bone grid search, leg exchange, propagation of parts
-   between frames), then each one's fine fit at full resolution and a lower learning rate
-   (`fine_lr`); the lowest loss after it is written (`finish_finalists`; off: only the lowest
-   loss after the coarse stage is finished). The start decides the basin, and the loss after
-   the fine fit tells good basins from bad ones best, so several starts go this far;
+   between frames; their candidates scored on the search mesh, `search_faces`), then each
+   one's fine fit at full resolution and a lower learning rate (`fine_lr`) for its first
+   `fine_race_steps`; the lowest loss there finishes the fine fit and is written
+   (`finish_finalists`; off: only the lowest loss after the coarse stage is finished). The
+   start decides the basin, and the loss in the fine fit tells good basins from bad ones best,
+   so several starts go this far;
 4. optionally, a last bone search from the fine fit's settled pose and a polish (`polish_steps`).
 
 `restarts` runs the whole schedule that many times with other seeds and
