@@ -89,10 +89,10 @@ def test_a_fit_config_field_added_since_at_its_default_still_matches():
     changed = json.loads(json.dumps(wanted))
     changed["fit_config"]["fine_score_every"] = 20
     assert not bench_fit._same_fit(older, changed)  # the new field away from its default: another fit
-    # a field whose default is not what the fit did before it existed (search_faces: the whole mesh)
-    del older["fit_config"]["search_faces"]
+    # a field whose default is not what the fit did before it existed (fine_race_steps: every finalist finished)
+    del older["fit_config"]["fine_race_steps"]
     assert not bench_fit._same_fit(older, wanted)
-    assert bench_fit._same_fit(older, {**wanted, "fit_config": {**wanted["fit_config"], "search_faces": None}})
+    assert bench_fit._same_fit(older, {**wanted, "fit_config": {**wanted["fit_config"], "fine_race_steps": 0}})
     assert not bench_fit._same_fit({**older, "frames": 5}, wanted)
     removed = json.loads(json.dumps(older))
     removed["fit_config"]["a_removed_move"] = True
