@@ -431,6 +431,8 @@ def test_smooth_choice_against_brute_force():
 def test_the_fine_stage_runs_at_its_own_learning_rate(fitted, tmp_path, monkeypatch):
     """The search's rate random-walks a fitted pose (see `FitConfig.fine_lr`): the fine stage and
     the polish after it must run at `fine_lr` (articulation at `fine_lr * articulation_lr_scale`)."""
+    import torch
+
     from ponymitsuba.train.fit import Optimiser
 
     root, mesh, _ = fitted
@@ -438,7 +440,8 @@ def test_the_fine_stage_runs_at_its_own_learning_rate(fitted, tmp_path, monkeypa
     original = Optimiser.run
 
     def recording(self, model, params, steps, targets, articulate, shade):
-        calls.append((steps, targets.resolution, sorted({g["lr"] for g in params})))
+        groups = params.param_groups if isinstance(params, torch.optim.Optimizer) else params  # the fine stage's own Adam goes on
+        calls.append((steps, targets.resolution, sorted({g["lr"] for g in groups})))
         return original(self, model, params, steps, targets, articulate, shade)
 
     monkeypatch.setattr(Optimiser, "run", recording)
