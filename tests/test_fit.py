@@ -248,6 +248,37 @@ def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
     np.testing.assert_allclose(np.degrees(found[:, knee, 0].numpy()), 25.0, atol=0.5)
 
 
+def test_the_mid_foot_leg_grid_finds_a_foreleg_bent_at_its_two_lower_joints():
+    """`leg_grid="mid_foot"`: the target's front left leg is bent at its middle and foot bones (values on
+    that grid, the top bone straight), the fit's leg straight: the search puts both back and leaves
+    the top bone alone; the groups name those two bones for every leg."""
+    import math
+
+    import torch
+
+    from ponymitsuba.rig.skeleton import FRONT_LEFT, LEG_NAMES, foot_bone, mid_bone, top_bone
+    from ponymitsuba.train.fit import bone_search_groups, search_bones
+
+    groups = dict(bone_search_groups(True, 90.0, "mid_foot"))
+    for leg, name in enumerate(LEG_NAMES):
+        assert [(bone, axis) for bone, axis, _ in groups[name]] == [(mid_bone(leg), 0), (foot_bone(leg), 0)]
+    resolution, frames = 64, 2
+    mid, foot, top = mid_bone(FRONT_LEFT), foot_bone(FRONT_LEFT), top_bone(FRONT_LEFT)
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0, leg_grid="mid_foot"), resolution, frames)
+    with torch.no_grad():
+        truth = model.to_angles(model.articulation.detach()).clone()
+        truth[:, mid, 0] = math.radians(-35.0)
+        truth[:, foot, 0] = math.radians(50.0)
+    targets = _mask_targets(_target_alpha(ctx, model, truth, resolution))
+
+    changed = search_bones(ctx, model, targets, seed=3)
+
+    found = np.degrees(model.to_angles(model.articulation.detach()).numpy())
+    assert changed["front_left"] == frames, changed
+    np.testing.assert_allclose(found[:, mid, 0], -35.0, atol=0.5)
+    np.testing.assert_allclose(found[:, foot, 0], 50.0, atol=0.5)
+    np.testing.assert_allclose(found[:, top, 0], 0.0, atol=1e-3)
+
 def test_split_tail_search_finds_a_tail_pose_in_fewer_renders():
     """The target's tail is raised (base flexion), its tip bent the other way and the base
     turned sideways by 15 degrees, all on the search grids: the split search (the two flexions on one grid,

@@ -81,6 +81,9 @@ class FitConfig:
     search chooses them, over the whole clip by dynamic programming (`smooth_choice`); 0: each
     frame on its own. A part the frame's image cannot place (a leg behind another) then follows
     its neighbours."""
+    leg_grid: str = "top_mid"
+    """The bones of each leg that the grid search turns (`searches.LEG_GRIDS`): "top_mid", the top and
+    middle bones' flexion; "mid_foot", the middle and foot bones'."""
     split_tail_search: bool = True
     """Search the tail's two flexions and then its side angle (`SPLIT_TAIL_BONE_SEARCH_GROUPS`: 53
     poses a frame) instead of all three on one grid (240), and the tail pivot's places with the
@@ -195,6 +198,10 @@ class FitConfig:
             value = getattr(self, name)
             if value is not None and not 0.0 < value < 180.0:
                 raise InputError(f"fit: {name} must be in (0, 180), got {value}")
+        from ponymitsuba.train.fit.searches import LEG_GRIDS
+
+        if self.leg_grid not in LEG_GRIDS:
+            raise InputError(f"fit: leg_grid must be one of {tuple(LEG_GRIDS)}, got {self.leg_grid!r}")
         if self.shading not in SHADINGS:
             raise InputError(f"fit: shading must be one of {SHADINGS}, got {self.shading!r}")
         if self.shading == "pbr":

@@ -88,8 +88,18 @@ _TAIL_TIP_FLEX = (-85.0, -60.0, -35.0, -10.0, 10.0, 35.0, 60.0, 85.0)  # clipped
 _TAIL_SIDE = (-40.0, -15.0, 15.0, 40.0)
 _HIP_GRID = (-50.0, -35.0, -20.0, -5.0, 10.0, 25.0, 40.0)
 _KNEE_GRID = (-50.0, -25.0, 0.0, 25.0, 50.0)
+_FOOT_GRID = (-25.0, 0.0, 25.0, 50.0, 75.0)  # the lowest joint bends one way (hoof tucked back) far more than the other
 _LEG_SEARCH_ORDER = (FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT)
-_LEG_GROUPS = tuple((LEG_NAMES[leg], ((top_bone(leg), 0, _HIP_GRID), (mid_bone(leg), 0, _KNEE_GRID))) for leg in _LEG_SEARCH_ORDER)
+LEG_GRIDS: dict[str, tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...]] = {
+    "top_mid": tuple((LEG_NAMES[leg], ((top_bone(leg), 0, _HIP_GRID), (mid_bone(leg), 0, _KNEE_GRID))) for leg in _LEG_SEARCH_ORDER),
+    "mid_foot": tuple((LEG_NAMES[leg], ((mid_bone(leg), 0, _HIP_GRID), (foot_bone(leg), 0, _FOOT_GRID))) for leg in _LEG_SEARCH_ORDER),
+}
+"""Each leg's grid group (`FitConfig.leg_grid`), 7 x 5 poses a frame: the flexion of its top and middle
+bones, or of its middle and foot bones. The heuristic skeleton splits the line from the spine to
+the foot in three, so a foreleg's top bone runs inside the chest from the withers: turning it
+swings the shoulder's flesh with the leg, and the visible leg bends at the other two (the 3D fit
+of the real gallop: top bones -13..8 degrees, middle -46..27, foot -22..77)."""
+_LEG_GROUPS = LEG_GRIDS["top_mid"]
 BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = (
     ("tail", ((TAIL_BASE, 0, _TAIL_FLEX), (TAIL_BASE, 1, (0.0,) + _TAIL_SIDE), (TAIL_TIP, 0, _TAIL_TIP_FLEX))),
 ) + _LEG_GROUPS
@@ -115,9 +125,12 @@ def _with_tail_tip_grid(groups, grid: tuple[float, ...]):
     return tuple((name, tuple((bone, axis, grid if (bone, axis) == (TAIL_TIP, 0) else angles) for bone, axis, angles in entries)) for name, entries in groups)
 
 
-def bone_search_groups(split_tail: bool, tail_range_deg: float = 90.0):
-    """`SPLIT_TAIL_BONE_SEARCH_GROUPS` or `BONE_SEARCH_GROUPS`, the tail bone's flexion on `tail_tip_grid(tail_range_deg)`."""
-    return _with_tail_tip_grid(SPLIT_TAIL_BONE_SEARCH_GROUPS if split_tail else BONE_SEARCH_GROUPS, tail_tip_grid(tail_range_deg))
+def bone_search_groups(split_tail: bool, tail_range_deg: float = 90.0, leg_grid: str = "top_mid"):
+    """`SPLIT_TAIL_BONE_SEARCH_GROUPS` or `BONE_SEARCH_GROUPS`, the tail bone's flexion on `tail_tip_grid(tail_range_deg)`,
+    the legs' groups `LEG_GRIDS[leg_grid]`."""
+    groups = SPLIT_TAIL_BONE_SEARCH_GROUPS if split_tail else BONE_SEARCH_GROUPS
+    groups = tuple(group for group in groups if group[0] not in LEG_NAMES) + LEG_GRIDS[leg_grid]
+    return _with_tail_tip_grid(groups, tail_tip_grid(tail_range_deg))
 
 
 _SEARCH_SPP = 1  # ranking candidates needs no smooth image
@@ -171,7 +184,7 @@ def search_bones(ctx: FitContext, model: ClipModel, targets: Targets, seed: int)
     clip (`smooth_choice`). Returns, per group, how many frames changed."""
     frames = model.articulation.shape[0]
     changed = {}
-    for name, entries in bone_search_groups(ctx.cfg.split_tail_search, model.tail_max_angle_deg):
+    for name, entries in bone_search_groups(ctx.cfg.split_tail_search, model.tail_max_angle_deg, ctx.cfg.leg_grid):
         angles = model.to_angles(model.articulation.detach())  # [T, 20, 3]
         candidates, combos = grid_candidates(model, entries)
         costs = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
