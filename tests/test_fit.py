@@ -251,7 +251,7 @@ def test_bone_search_finds_a_leg_pose_the_masks_give_no_gradient_towards():
 def test_the_mid_foot_leg_grid_finds_a_foreleg_bent_at_its_two_lower_joints():
     """`leg_grid="mid_foot"`: the target's front left leg is bent at its middle and foot bones (values on
     that grid, the top bone straight), the fit's leg straight: the search puts both back and leaves
-    the top bone alone; the groups name those two bones for every leg."""
+    the top bone alone; the groups name those two bones for every leg ("both": after the top and middle bones' groups)."""
     import math
 
     import torch
@@ -260,8 +260,10 @@ def test_the_mid_foot_leg_grid_finds_a_foreleg_bent_at_its_two_lower_joints():
     from ponymitsuba.train.fit import bone_search_groups, search_bones
 
     groups = dict(bone_search_groups(True, 90.0, "mid_foot"))
+    both = dict(bone_search_groups(True, 90.0, "both"))
     for leg, name in enumerate(LEG_NAMES):
         assert [(bone, axis) for bone, axis, _ in groups[name]] == [(mid_bone(leg), 0), (foot_bone(leg), 0)]
+        assert both[name] == dict(bone_search_groups(True, 90.0, "top_mid"))[name] and both[f"{name}_lower"] == groups[name]
     resolution, frames = 64, 2
     mid, foot, top = mid_bone(FRONT_LEFT), foot_bone(FRONT_LEFT), top_bone(FRONT_LEFT)
     ctx, model = _side_view(FitConfig(rgb_weight=0.0, leg_grid="mid_foot"), resolution, frames)

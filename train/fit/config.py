@@ -83,7 +83,8 @@ class FitConfig:
     its neighbours."""
     leg_grid: str = "top_mid"
     """The bones of each leg that the grid search turns (`searches.LEG_GRIDS`): "top_mid", the top and
-    middle bones' flexion; "mid_foot", the middle and foot bones'."""
+    middle bones' flexion; "mid_foot", the middle and foot bones'; "both", the first for every leg and
+    then the second (the legs' grid search takes twice as long)."""
     split_tail_search: bool = True
     """Search the tail's two flexions and then its side angle (`SPLIT_TAIL_BONE_SEARCH_GROUPS`: 53
     poses a frame) instead of all three on one grid (240), and the tail pivot's places with the

@@ -94,8 +94,10 @@ LEG_GRIDS: dict[str, tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], 
     "top_mid": tuple((LEG_NAMES[leg], ((top_bone(leg), 0, _HIP_GRID), (mid_bone(leg), 0, _KNEE_GRID))) for leg in _LEG_SEARCH_ORDER),
     "mid_foot": tuple((LEG_NAMES[leg], ((mid_bone(leg), 0, _HIP_GRID), (foot_bone(leg), 0, _FOOT_GRID))) for leg in _LEG_SEARCH_ORDER),
 }
+LEG_GRIDS["both"] = LEG_GRIDS["top_mid"] + tuple((f"{name}_lower", entries) for name, entries in LEG_GRIDS["mid_foot"])
 """Each leg's grid group (`FitConfig.leg_grid`), 7 x 5 poses a frame: the flexion of its top and middle
-bones, or of its middle and foot bones. The heuristic skeleton splits the line from the spine to
+bones, or of its middle and foot bones ("both": the first for every leg, then the second, named
+`<leg>_lower`). The heuristic skeleton splits the line from the spine to
 the foot in three, so a foreleg's top bone runs inside the chest from the withers: turning it
 swings the shoulder's flesh with the leg, and the visible leg bends at the other two (the 3D fit
 of the real gallop: top bones -13..8 degrees, middle -46..27, foot -22..77)."""
@@ -129,7 +131,7 @@ def bone_search_groups(split_tail: bool, tail_range_deg: float = 90.0, leg_grid:
     """`SPLIT_TAIL_BONE_SEARCH_GROUPS` or `BONE_SEARCH_GROUPS`, the tail bone's flexion on `tail_tip_grid(tail_range_deg)`,
     the legs' groups `LEG_GRIDS[leg_grid]`."""
     groups = SPLIT_TAIL_BONE_SEARCH_GROUPS if split_tail else BONE_SEARCH_GROUPS
-    groups = tuple(group for group in groups if group[0] not in LEG_NAMES) + LEG_GRIDS[leg_grid]
+    groups = tuple(group for group in groups if group[0] not in LEG_NAMES) + LEG_GRIDS[leg_grid]  # the tail's, then the legs'
     return _with_tail_tip_grid(groups, tail_tip_grid(tail_range_deg))
 
 
