@@ -25,7 +25,7 @@ def test_bench_fit_smoke(tmp_path, capsys):
     for key in ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate"):
         assert 0.0 <= row[key] <= 1.0, (key, row)
     assert {"headings", "coarse", "fine"} <= row["phase_seconds"].keys()
-    assert set(report["summary"]) == set(bench_fit.SUMMARISED)
+    assert set(bench_fit.SUMMARISED) - {"pck_tail"} <= set(report["summary"]) <= set(bench_fit.SUMMARISED)  # the tail may be hidden in 2 frames
     assert report["summary"]["mask_iou"]["min"] == row["mask_iou"]
     assert report["fit_config"]["coarse_steps"] == 2
     table = (tmp_path / "out" / "fit_bench.md").read_text()
@@ -36,6 +36,29 @@ def test_bench_fit_smoke(tmp_path, capsys):
     cfg = bench_fit.FitBenchConfig(clips=("walk",), frames=2, resolution=64, spp=2, fit_set=TINY_FIT, cache=str(tmp_path / "cache"))
     bench_fit.run(cfg, tmp_path / "again")
     assert frame.stat().st_mtime_ns == written
+
+
+def test_part_pck_counts_the_legs_and_the_tail_apart():
+    """Hand-made landmarks, box 100 px (threshold 10 px), 2 frames: one leg landmark of 24 off by 11 px,
+    the tail off by 20 px in one frame and hidden in the other, a hidden leg landmark off by 50."""
+    import numpy as np
+
+    from ponymitsuba.mesh.landmarks import NAMES
+
+    target = np.zeros((2, 20, 2))
+    predicted = target.copy()
+    visible = np.ones((2, 20), dtype=bool)
+    boxes = np.array([[0.0, 0.0, 100.0, 50.0]] * 2)
+    hoof, knee, tail = NAMES.index("front_left_hoof"), NAMES.index("back_right_knee"), NAMES.index("tail")
+    predicted[0, hoof, 0] = 11.0
+    predicted[1, knee, 1] = 50.0
+    visible[1, knee] = False
+    predicted[0, tail, 1] = 20.0
+    visible[1, tail] = False
+    scores = bench_fit.part_pck(predicted, target, visible, boxes)
+    assert scores == {"pck_legs": 22 / 23, "pck_tail": 0.0}
+    visible[0, tail] = False
+    assert "pck_tail" not in bench_fit.part_pck(predicted, target, visible, boxes)
 
 
 def test_the_clips_are_not_the_readme_clip_and_cover_every_gait():

@@ -141,10 +141,31 @@ def clip_scores(fit_dir: Path, clip_dir: Path) -> dict:
         row["pck_all"] = pck(predicted, target, every, boxes)
         row["pck_visible"] = scores["pck@0.1"]
         row["leg_swap_rate"] = leg_swap_rate(predicted, target, every, boxes, LANDMARK_LEFT_RIGHT_SWAP)
+        row.update(part_pck(predicted, target, visible, boxes))
     return row
 
 
-SUMMARISED = ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate", "seconds")
+def part_pck(predicted: np.ndarray, target: np.ndarray, visible: np.ndarray, boxes: np.ndarray) -> dict[str, float]:
+    """PCK@0.1 over the visible landmarks of each part of `PART_LANDMARKS` ({"pck_legs", "pck_tail"}; a part
+    with no visible landmark is left out), from landmarks [T, 20, 2], visibility [T, 20] and boxes [T, 4]."""
+    from ponymitsuba.metrics import pck
+
+    return {f"pck_{part}": pck(predicted[:, ids], target[:, ids], visible[:, ids], boxes)
+            for part, ids in PART_LANDMARKS.items() if visible[:, ids].any()}
+
+
+def _part_landmarks() -> dict[str, list[int]]:
+    from ponymitsuba.mesh.landmarks import NAMES
+
+    legs = [i for i, name in enumerate(NAMES) if name.endswith(("_hoof", "_knee", "_upper"))]
+    return {"legs": legs, "tail": [NAMES.index("tail")]}
+
+
+PART_LANDMARKS = _part_landmarks()
+"""Landmarks (indices into `mesh.landmarks.NAMES`) of the parts whose visible PCK gets a column: the legs'
+12 (hooves, knees, upper legs) and the tail's."""
+
+SUMMARISED = ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate", "seconds", "pck_legs", "pck_tail")
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -233,13 +254,15 @@ def _cell(value) -> str:
 
 def markdown_table(report: dict) -> str:
     """The per-clip rows and the summary as a Markdown table (phase seconds in the last column)."""
-    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | seconds | seconds per phase |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    figures = SUMMARISED[:4] + SUMMARISED[5:]  # seconds go last, before the phases
     for row in report["rows"]:
         phases = ", ".join(f"{k} {v:.0f}" for k, v in row["phase_seconds"].items())
-        lines.append(f"| {row['clip']} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:4]) + f" | {row['seconds']:.0f} | {phases} |")
+        lines.append(f"| {row['clip']} | " + " | ".join(_cell(row.get(k)) for k in figures) + f" | {row['seconds']:.0f} | {phases} |")
     for stat in ("min", "mean"):
-        cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in SUMMARISED]
-        lines.append(f"| **{stat}** | " + " | ".join(cells[:4]) + f" | {cells[4]} | |")
+        cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in figures + ("seconds",)]
+        lines.append(f"| **{stat}** | " + " | ".join(cells) + " | |")
     return "\n".join(lines)
 
 
@@ -280,7 +303,7 @@ def main(args: argparse.Namespace) -> int:
     def progress(row):
         if not args.json:
             print(f"  {row['clip']}: mask IoU {row['mask_iou']:.3f}, PCK visible {_cell(row.get('pck_visible'))}, "
-                  f"leg swaps {_cell(row.get('leg_swap_rate'))} ({row['seconds']:.0f} s{', reused' if row['reused'] else ''})", file=sys.stderr)
+                  f"leg swaps {_cell(row.get('leg_swap_rate'))}, PCK legs {_cell(row.get('pck_legs'))}, tail {_cell(row.get('pck_tail'))} ({row['seconds']:.0f} s{', reused' if row['reused'] else ''})", file=sys.stderr)
 
     report = run(cfg, args.out, progress, show_progress=not (args.quiet or args.json))  # its outputs are written by now
     print_report(report, args.json, markdown_table(report), list(OUTPUTS), args.out)
