@@ -259,6 +259,8 @@ def test_the_mid_foot_leg_grid_finds_a_foreleg_bent_at_its_two_lower_joints():
     from ponymitsuba.rig.skeleton import FRONT_LEFT, LEG_NAMES, foot_bone, mid_bone, top_bone
     from ponymitsuba.train.fit import bone_search_groups, search_bones
 
+    with pytest.raises(InputError, match="leg_grid must be one of"):
+        FitConfig(leg_grid="hips").validate()
     groups = dict(bone_search_groups(True, 90.0, "mid_foot"))
     both = dict(bone_search_groups(True, 90.0, "both"))
     for leg, name in enumerate(LEG_NAMES):
