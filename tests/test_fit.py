@@ -112,6 +112,41 @@ def test_the_fine_race_finishes_only_the_finalist_with_the_lowest_loss_after_it(
     assert sum(r[0] for r in runs) == run_length(cfg)
 
 
+def test_a_finalist_rerun_starts_where_the_first_finalist_started_and_takes_its_own_path(fitted, tmp_path, monkeypatch):
+    """`finalist_reruns=1`: a third finalist begins its coarse stage from the first finalist's state
+    as it was before that finalist's own coarse stage, its Adam steps take other samples (the
+    losses after the coarse stage differ), it races like the others and is logged as a rerun."""
+    import torch
+
+    from ponymitsuba.train.fit import Optimiser, run_length
+
+    root, mesh, _ = fitted
+    starts, ends = [], []
+    run = Optimiser.run
+
+    def recording(self, model, params, steps, targets, *args, **kwargs):
+        if steps == 2 and targets.resolution == 32 and not isinstance(params, torch.optim.Optimizer) and len(params) > 2:  # a coarse half
+            starts.append(model.articulation.detach().clone())
+        loss = run(self, model, params, steps, targets, *args, **kwargs)
+        ends.append((steps, targets.resolution, loss))
+        return loss
+
+    monkeypatch.setattr(Optimiser, "run", recording)
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
+                    coarse_steps=4, fine_steps=3, fine_race_steps=1, coarse_candidates=2, finalist_reruns=1, bone_search=False, leg_swaps=False,
+                    tail_root_search=False, propagate_reach=0)
+    log = fit_clip(root / "clip", mesh, tmp_path / "rerun", cfg, show_progress=False)["search"]
+    assert [(f["candidate_rank"], f["rerun"]) for f in log["finalists"]] == [(0, False), (1, False), (0, True)]
+    assert [f["fine_steps"] for f in log["finalists"]] == [1, 1, 1]  # the race
+    # the 2 candidates' brief fits, then each finalist's coarse stage in two halves (2 steps at 32 px each)
+    assert len(starts) == 2 + 6
+    starts = starts[2:]
+    assert torch.equal(starts[0], starts[4]) and not torch.equal(starts[0], starts[2])
+    coarse = [loss for steps, resolution, loss in ends if (steps, resolution) == (2, 32)][-6:]
+    assert coarse[1] != coarse[5]  # the same start, other samples: another path
+    assert run_length(cfg) == 2 * 2 + 2 * 2 + 3 * 4 + 3 * 1 + 2
+    assert log["finalist"] == int(np.argmin([f["loss"] for f in log["finalists"]]))
+
 def test_each_start_tries_its_best_library_motions_as_candidates(fitted, tmp_path):
     root, mesh, _ = fitted
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=2, candidates=1, candidate_steps=2, library_motions=2, coarse_candidates=1,

@@ -53,6 +53,11 @@ class FitConfig:
     """Candidates (the best after their brief fits) that each go through the coarse stage and its
     searches; the finalists. Which basin a fit ends in is decided by its start, so several starts
     go this far (see `finish_finalists` for which one is written)."""
+    finalist_reruns: int = 0
+    """More finalists that are the first one again, from the same start: the coarse stage's Adam
+    steps take other samples, so its path through the coarse stage and the searches, and the basin
+    it ends in, differ (two runs from one start have ended 0.04 apart in loss). Each costs a
+    finalist's coarse stage, searches and race."""
     library_motions: int = 2
     """Gait library motions tried per start (heading and twin), the best-matching first: each is
     its own candidate (`searches.library_motions`)."""
@@ -184,7 +189,7 @@ class FitConfig:
         for name in ("resolution", "coarse_resolution", "hypotheses", "restarts"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates", "propagate_reach",
+        for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates", "finalist_reruns", "propagate_reach",
                      "fine_race_steps", "fine_score_every"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")

@@ -106,6 +106,7 @@ def search_widths(cfg: FitConfig) -> tuple[int, int, int]:
 def run_length(cfg: FitConfig) -> int:
     """Adam steps of one run of the schedule (the progress bar's unit)."""
     keep, per_heading, finalist_count = search_widths(cfg)
+    finalist_count += max(0, int(cfg.finalist_reruns)) if cfg.finish_finalists else 0
     raced = race_steps(cfg) if cfg.finish_finalists else 0
     fine = finalist_count * raced + cfg.fine_steps - raced + cfg.polish_steps
     return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + fine
@@ -209,6 +210,12 @@ class _Run:
                     tried.append((loss, len(tried), candidate))
         return [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
 
+    def rerun(self, first: dict) -> ClipModel:
+        """A finalist from the state `first` (the first finalist's, before its coarse stage)."""
+        model = self.new_model(first["root_rotation"], first["root_translation"])
+        model.load_state_dict(first)
+        return model
+
     def coarse(self, candidate: ClipModel, moves: dict) -> None:
         """The coarse stage in two halves, each followed by the discrete moves that are on."""
         cfg, ctx = self.cfg, self.ctx
@@ -244,7 +251,11 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     run = _Run(ctx, bar)
     finished = []
     raced_whole = cfg.finish_finalists and race_steps(cfg) == cfg.fine_steps  # every finalist finishes before the choice
-    for rank, candidate in enumerate(run.finalists(run.headings())):
+    finalists = run.finalists(run.headings())
+    first = {name: value.detach().clone() for name, value in finalists[0].state_dict().items()}
+    reruns = max(0, int(cfg.finalist_reruns)) if cfg.finish_finalists else 0
+    for rank in range(len(finalists) + reruns):
+        candidate = finalists[rank] if rank < len(finalists) else run.rerun(first)
         moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": []}
         run.coarse(candidate, moves)
         fine = FineStage(run, candidate)
@@ -254,7 +265,8 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
                 run.polish(candidate, moves)
         loss = score(ctx, candidate, run_seed(cfg, SeedStream.FINALIST_SCORE))  # every finalist by the same render
         finished.append((loss, rank, candidate, moves, fine))
-        run.log["finalists"].append({"candidate_rank": rank, "loss": loss, "fine_steps": fine.steps})
+        run.log["finalists"].append({"candidate_rank": rank if rank < len(finalists) else 0, "rerun": rank >= len(finalists),
+                                     "loss": loss, "fine_steps": fine.steps})
     _, chosen, model, moves, fine = min(finished, key=lambda item: item[:2])
     if not raced_whole:  # the winner of the race (or, with finish_finalists off, of the coarse stage) goes on
         fine.step(cfg.fine_steps - fine.steps)
