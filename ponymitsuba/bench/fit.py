@@ -16,8 +16,9 @@ by `fit_score` from poses.json and meshes/ alone: mask IoU, PCK@0.1 over the 20 
 (occluded ones included, "all") and over the visible ones (the paper's), the leg-swap rate
 (`metrics.leg_swap_rate`: the share of frames whose PCK rises when the left and right legs'
 landmarks are exchanged), the visible PCK of the legs' 12 landmarks and of the tail's (`part_pck`)
-and the seconds of each phase (metrics.json's `search.seconds`). Per clip and summarised (min, mean). Written under --out: fit_bench.json, fit_bench.md (both after
-each clip), and each clip's fit in fits/<clip>/ (reused by a later run with the same settings).
+and the seconds of each phase (metrics.json's `search.seconds`). Per clip and summarised (min,
+mean). Written under --out: fit_bench.json, fit_bench.md (both after each clip), and each clip's
+fit in fits/<clip>/ (reused by a later run with the same settings).
 
     ponymitsuba bench fit --out out/bench-fit                   # every clip (7-20 min each; re-run to resume)
     ponymitsuba bench fit --clips horse_s12_near70,walk --out out/bench-fit-quick

@@ -56,8 +56,9 @@ class FitConfig:
     finalist_reruns: int = 0
     """More finalists that are the first one again, from the same start: the coarse stage's Adam
     steps take other samples, so its path through the coarse stage and the searches, and the basin
-    it ends in, differ (two runs from one start have ended 0.04 apart in loss). Each costs a
-    finalist's coarse stage, searches and race."""
+    it ends in, differ (fits grown from one candidate have ended up to 0.045 apart in loss). Each
+    costs a finalist's coarse stage, searches and race. Only with `finish_finalists` (off: ignored,
+    since the finalists are then chosen before their fine stage)."""
     library_motions: int = 2
     """Gait library motions tried per start (heading and twin), the best-matching first: each is
     its own candidate (`searches.library_motions`)."""
