@@ -57,8 +57,7 @@ class FitConfig:
     """More finalists that are the first one again, from the same start: the coarse stage's Adam
     steps take other samples, so its path through the coarse stage and the searches, and the basin
     it ends in, differ (fits grown from one candidate have ended up to 0.045 apart in loss). Each
-    costs a finalist's coarse stage, searches and race. Only with `finish_finalists` (off: ignored,
-    since the finalists are then chosen before their fine stage)."""
+    costs a finalist's coarse stage, searches and race. Only with `finish_finalists` on (off: ignored)."""
     library_motions: int = 2
     """Gait library motions tried per start (heading and twin), the best-matching first: each is
     its own candidate (`searches.library_motions`)."""
