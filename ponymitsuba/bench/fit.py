@@ -166,7 +166,7 @@ PART_LANDMARKS = _part_landmarks()
 """Landmarks (indices into `mesh.landmarks.NAMES`) of the parts whose visible PCK gets a column: the legs'
 12 (hooves, knees, upper legs) and the tail's."""
 
-SUMMARISED = ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate", "seconds", "pck_legs", "pck_tail")
+SUMMARISED = ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate", "pck_legs", "pck_tail", "seconds")
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -257,12 +257,11 @@ def markdown_table(report: dict) -> str:
     """The per-clip rows and the summary as a Markdown table (phase seconds in the last column)."""
     lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    figures = SUMMARISED[:4] + SUMMARISED[5:]  # seconds go last, before the phases
     for row in report["rows"]:
         phases = ", ".join(f"{k} {v:.0f}" for k, v in row["phase_seconds"].items())
-        lines.append(f"| {row['clip']} | " + " | ".join(_cell(row.get(k)) for k in figures) + f" | {row['seconds']:.0f} | {phases} |")
+        lines.append(f"| {row['clip']} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} |")
     for stat in ("min", "mean"):
-        cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in figures + ("seconds",)]
+        cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in SUMMARISED]
         lines.append(f"| **{stat}** | " + " | ".join(cells) + " | |")
     return "\n".join(lines)
 

@@ -103,10 +103,15 @@ def search_widths(cfg: FitConfig) -> tuple[int, int, int]:
     return keep, per_heading, min(max(1, cfg.coarse_candidates), keep * per_heading)
 
 
+def finalist_reruns(cfg: FitConfig) -> int:
+    """Reruns of the first finalist that the schedule makes (`FitConfig.finalist_reruns`, only with `finish_finalists`)."""
+    return int(cfg.finalist_reruns) if cfg.finish_finalists else 0
+
+
 def run_length(cfg: FitConfig) -> int:
     """Adam steps of one run of the schedule (the progress bar's unit)."""
     keep, per_heading, finalist_count = search_widths(cfg)
-    finalist_count += max(0, int(cfg.finalist_reruns)) if cfg.finish_finalists else 0
+    finalist_count += finalist_reruns(cfg)
     raced = race_steps(cfg) if cfg.finish_finalists else 0
     fine = finalist_count * raced + cfg.fine_steps - raced + cfg.polish_steps
     return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + fine
@@ -252,8 +257,8 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     finished = []
     raced_whole = cfg.finish_finalists and race_steps(cfg) == cfg.fine_steps  # every finalist finishes before the choice
     finalists = run.finalists(run.headings())
-    first = {name: value.detach().clone() for name, value in finalists[0].state_dict().items()}
-    reruns = max(0, int(cfg.finalist_reruns)) if cfg.finish_finalists else 0
+    reruns = finalist_reruns(cfg)
+    first = {name: value.detach().clone() for name, value in finalists[0].state_dict().items()} if reruns else None
     for rank in range(len(finalists) + reruns):
         candidate = finalists[rank] if rank < len(finalists) else run.rerun(first)
         moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": []}

@@ -101,16 +101,15 @@ bones, or of its middle and foot bones ("both": the first for every leg, then th
 the foot in three, so a foreleg's top bone runs inside the chest from the withers: turning it
 swings the shoulder's flesh with the leg, and the visible leg bends at the other two (the 3D fit
 of the real gallop: top bones -13..8 degrees, middle -46..27, foot -22..77)."""
-_LEG_GROUPS = LEG_GRIDS["top_mid"]
-BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = (
-    ("tail", ((TAIL_BASE, 0, _TAIL_FLEX), (TAIL_BASE, 1, (0.0,) + _TAIL_SIDE), (TAIL_TIP, 0, _TAIL_TIP_FLEX))),
-) + _LEG_GROUPS
-"""The groups of `search_bones` (`FitConfig.split_tail_search` off): the tail's three angles on one
-grid (6 x 5 x 8 = 240 poses a frame), then each leg's hip and knee (7 x 5)."""
-SPLIT_TAIL_BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = (
+_TAIL_GROUPS = (("tail", ((TAIL_BASE, 0, _TAIL_FLEX), (TAIL_BASE, 1, (0.0,) + _TAIL_SIDE), (TAIL_TIP, 0, _TAIL_TIP_FLEX))),)
+_SPLIT_TAIL_GROUPS = (
     ("tail", ((TAIL_BASE, 0, _TAIL_FLEX), (TAIL_TIP, 0, _TAIL_TIP_FLEX))),
     ("tail_side", ((TAIL_BASE, 1, (0.0,) + _TAIL_SIDE),)),
-) + _LEG_GROUPS
+)
+BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = _TAIL_GROUPS + LEG_GRIDS["top_mid"]
+"""The groups of `search_bones` (`FitConfig.split_tail_search` off): the tail's three angles on one
+grid (6 x 5 x 8 = 240 poses a frame), then each leg's hip and knee (7 x 5)."""
+SPLIT_TAIL_BONE_SEARCH_GROUPS: tuple[tuple[str, tuple[tuple[int, int, tuple[float, ...]], ...]], ...] = _SPLIT_TAIL_GROUPS + LEG_GRIDS["top_mid"]
 """The groups with `FitConfig.split_tail_search`: the tail's two flexions (6 x 8), then its side
 angle (5) given them: 53 poses a frame instead of 240 (the tail is 1 of the 20 landmarks and was
 a quarter of the fit's time)."""
@@ -130,8 +129,7 @@ def _with_tail_tip_grid(groups, grid: tuple[float, ...]):
 def bone_search_groups(split_tail: bool, tail_range_deg: float = 90.0, leg_grid: str = "top_mid"):
     """`SPLIT_TAIL_BONE_SEARCH_GROUPS` or `BONE_SEARCH_GROUPS`, the tail bone's flexion on `tail_tip_grid(tail_range_deg)`,
     the legs' groups `LEG_GRIDS[leg_grid]`."""
-    groups = SPLIT_TAIL_BONE_SEARCH_GROUPS if split_tail else BONE_SEARCH_GROUPS
-    groups = tuple(group for group in groups if group[0] not in LEG_NAMES) + LEG_GRIDS[leg_grid]  # the tail's, then the legs'
+    groups = (_SPLIT_TAIL_GROUPS if split_tail else _TAIL_GROUPS) + LEG_GRIDS[leg_grid]
     return _with_tail_tip_grid(groups, tail_tip_grid(tail_range_deg))
 
 
