@@ -161,6 +161,12 @@ class FitConfig:
     pbr: PbrOptions = field(default_factory=PbrOptions)
     """Options of the "pbr" shading (`scenes.pbr.PbrOptions`: integrator, bsdf, roughness, envmap, ...),
     e.g. `--set shading=pbr --set pbr.bsdf=principled`; unused under "shading"."""
+    tip_weight: float = 0.0
+    """Weight of the tip term (`objective.tip_term`, per frame): the tips of the target silhouette (`silhouette_tips`:
+    hooves, a streaming tail's tip) matched one to one to the mesh's projected hooves, nose and tail tip, summed
+    distances in crop widths. A leg laid on its partner's silhouette leg, or a tail hidden in the rump, leaves a
+    target tip unmatched, which the mask terms hardly price (a thin part has few pixels, little depth). It is part
+    of every loss the fit scores by (the stages, the searches, the finalists). 0: off."""
     smooth_weight: float = 1.0
     """Temporal smoothness of the root pose and of the articulation velocities."""
     max_angle_deg: float = 90.0
@@ -196,6 +202,8 @@ class FitConfig:
         for name in ("lr", "fine_lr"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
+        if not (self.tip_weight >= 0 and math.isfinite(self.tip_weight)):
+            raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
         if int(self.library_motions) < 1:
             raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
         if self.search_faces is not None and int(self.search_faces) < 100:

@@ -19,10 +19,20 @@ class Targets:
     dts: torch.Tensor  # [T, 2, R, R]: outside distance, inside distance (/ R)
     images: torch.Tensor  # [T, R, R, 3] linear RGB
     resolution: int
+    tips: list[torch.Tensor] | None = None  # per frame [K_t, 2] pixels: `silhouette_tips` of the mask (`frame_tips`)
 
     def repeat(self, copies: int) -> Targets:
         """The frames `copies` times over ([copies T, ...]), to score that many candidate poses of the clip at once."""
-        return Targets(*(x.repeat((copies,) + (1,) * (x.ndim - 1)) for x in (self.masks, self.dts, self.images)), self.resolution)
+        repeated = (x.repeat((copies,) + (1,) * (x.ndim - 1)) for x in (self.masks, self.dts, self.images))
+        return Targets(*repeated, self.resolution, None if self.tips is None else self.tips * copies)
+
+    def frame_tips(self) -> list[torch.Tensor]:
+        """The tips of every frame's target silhouette ([K_t, 2] pixels, `ponymitsuba.silhouette_tips`), found once."""
+        if self.tips is None:
+            from ponymitsuba.silhouette_tips import silhouette_tips
+
+            self.tips = [torch.as_tensor(silhouette_tips(mask.numpy() > 0.5), dtype=torch.float32) for mask in self.masks]
+        return self.tips
 
 
 def clip_targets(frames, resolution: int) -> Targets:
@@ -59,6 +69,10 @@ def _default_world_to_camera() -> np.ndarray:
     return Camera().world_to_camera  # the same at every image size
 
 
+TIP_LANDMARKS = ("front_left_hoof", "back_left_hoof", "back_right_hoof", "front_right_hoof", "nose", "tail")
+"""The mesh's end points (`mesh.landmarks`, by geometry alone) matched to the target silhouette's tips (`FitConfig.tip_weight`)."""
+
+
 @dataclass
 class FitContext:
     """What every step, search and stage of one clip's fit shares.
@@ -79,12 +93,17 @@ class FitContext:
     search_vertices: torch.Tensor | None = field(init=False)  # [V'] indices into `rest` of the search mesh (None: the fit mesh)
     search_faces: torch.Tensor | None = field(init=False)  # [F', 3] the search mesh's faces, indexing `search_vertices`
     tail_strand: object = field(init=False)  # `rig.tail.TailStrand` of a hanging tail (`FitConfig.tail_strand`), else None
+    end_vertices: torch.Tensor = field(init=False)  # [6] indices into `rest`: the hooves, nose and tail tip (`TIP_LANDMARKS`)
 
     def __post_init__(self) -> None:
         self.rest = self.instance.rest_vertices
         self.faces = torch.as_tensor(self.instance.mesh.faces)
         self.w2c = torch.tensor(self.world_to_camera, dtype=torch.float32)
         self.search_vertices, self.search_faces = search_mesh(self.rest, self.faces, self.cfg.search_faces)
+        from ponymitsuba.mesh.landmarks import NAMES, landmark_vertices
+
+        landmarks = landmark_vertices(self.rest.detach().numpy())
+        self.end_vertices = torch.tensor([landmarks[NAMES.index(name)] for name in TIP_LANDMARKS], dtype=torch.long)
         self.tail_strand = None
         if self.cfg.tail_strand:
             from ponymitsuba.rig.tail import find_tail_strand, is_hanging_tail

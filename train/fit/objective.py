@@ -46,6 +46,17 @@ def image_terms(image: torch.Tensor, targets: Targets, cfg: FitConfig, shade: bo
     return per_frame, terms
 
 
+def tip_term(ctx: FitContext, vertices: torch.Tensor, targets: Targets) -> torch.Tensor:
+    """[N] `losses.tip_matching` of the fit mesh's end points (`context.TIP_LANDMARKS`) in posed vertices
+    [N, V, 3] against the tips of the targets' silhouettes (N frames of `targets`)."""
+    from ponymitsuba.render.reference import project
+
+    points = vertices[:, ctx.end_vertices]  # [N, 6, 3]
+    size = targets.resolution
+    uv = project(points, ctx.w2c.expand(len(points), 4, 4), ctx.fov, size, size)[..., :2]
+    return losses.tip_matching(uv, targets.frame_tips(), size)
+
+
 def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: bool, shade: bool, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The loss of the whole clip (image terms, smoothness, regularisers of the stages that move
     the articulation) by one render with `seed`, and that render [T, R, R, 4] (detached)."""
@@ -54,6 +65,9 @@ def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: b
     frames = vertices.shape[0]
     image = render_clip(ctx, model, vertices, targets.resolution, shade, seed)
     per_frame, terms = image_terms(image, targets, cfg, shade)
+    if cfg.tip_weight > 0:
+        terms["tips"] = tip_term(ctx, vertices, targets)
+        per_frame = per_frame + cfg.tip_weight * terms["tips"]
     loss = per_frame.mean()
     if frames > 1:
         loss = loss + cfg.smooth_weight * ((model.root_rotation[1:] - model.root_rotation[:-1]) ** 2).mean()
@@ -76,16 +90,18 @@ def score(ctx: FitContext, model: ClipModel, seed: int) -> float:
 
 
 def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, candidates: torch.Tensor, chunk: int = 8, spp: int = 4) -> torch.Tensor:
-    """Image loss [C, T] of every frame of the clip posed with each raw articulation of `candidates` [C, T, 20, 3],
-    rendered on the search mesh (`FitConfig.search_faces`) where there is one."""
+    """Image loss [C, T] (with the tip term, `FitConfig.tip_weight`) of every frame of the clip posed with each raw
+    articulation of `candidates` [C, T, 20, 3], rendered on the search mesh (`FitConfig.search_faces`) where there is one."""
     frames = candidates.shape[1]
     weights = model.weights(ctx.rest)
     costs = []
     for start in range(0, len(candidates), chunk):
         raw = candidates[start : start + chunk]
         vertices = torch.cat([model.vertices(ctx.rest, weights=weights, rotations=model.to_angles(r)) for r in raw])
+        repeated = targets.repeat(len(raw))
+        tips = ctx.cfg.tip_weight * tip_term(ctx, vertices, repeated) if ctx.cfg.tip_weight > 0 else 0.0
         if ctx.search_vertices is not None:
             vertices = vertices[:, ctx.search_vertices]
         image = render_clip(ctx, model, vertices, targets.resolution, ctx.shade, seed, spp=spp, faces=ctx.search_faces)
-        costs.append(image_terms(image, targets.repeat(len(raw)), ctx.cfg, ctx.shade)[0].reshape(len(raw), frames))
+        costs.append((image_terms(image, repeated, ctx.cfg, ctx.shade)[0] + tips).reshape(len(raw), frames))
     return torch.cat(costs)
