@@ -89,12 +89,13 @@ def test_the_tip_term_is_low_for_the_pose_the_target_was_rendered_with_and_price
     distance between the two hooves."""
     import math
 
+    from test_fit import _mask_targets, _side_view
+
     from ponymitsuba.render.reference import project
     from ponymitsuba.rig.skeleton import FRONT_LEFT, FRONT_RIGHT, leg_bones, top_bone
     from ponymitsuba.train.fit import FitConfig, FitContext, render_clip
     from ponymitsuba.train.fit.context import TIP_LANDMARKS
     from ponymitsuba.train.fit.objective import tip_term
-    from tests.test_fit import _mask_targets, _side_view
 
     resolution = 96
     cfg = FitConfig(rgb_weight=0.0, tip_weight=1.0)
