@@ -219,33 +219,38 @@ def silhouette_chamfer(points_uv: torch.Tensor, target_uv: torch.Tensor, exterio
     return outside + uncovered
 
 
-def tip_matching(points: torch.Tensor, tips: list[torch.Tensor], image_size: int, eps: float = 0.5) -> torch.Tensor:
+def tip_matching(points: torch.Tensor, tips: torch.Tensor, image_size: int, eps: float = 0.5) -> torch.Tensor:
     """[T] the distance from every tip of a frame's target silhouette to the predicted point matched to it.
 
     Ours (beyond the public code): points [T, P, 2] are projected end points of the mesh (hooves,
-    nose, tail tip; pixels), tips[t] [K_t, 2] the target's `silhouette_tips` (pixels). Each frame's
-    tips and points are matched one to one by least total distance (`linear_sum_assignment`,
-    without autograd; points left over, e.g. a hoof hidden behind another leg, cost nothing), and
-    the value is the sum over the tips of the matched distance, in units of the image size, made
-    smooth within `eps` pixels (sqrt(d^2 + eps^2) - eps). A target leg that no predicted leg covers
-    thus pulls the leg matched to it across, with a force that does not fade with the distance.
+    nose, tail tip; pixels), tips [T, K, 2] the target's `silhouette_tips` (pixels; rows of NaN
+    where a frame has fewer than K). Each frame's tips and points are matched one to one by least
+    total distance (`linear_sum_assignment`, without autograd; points left over, e.g. a hoof hidden
+    behind another leg, cost nothing), and the value is the sum over the tips of the matched
+    distance, in units of the image size, made smooth within `eps` pixels (sqrt(d^2 + eps^2) - eps).
+    A target leg that no predicted leg covers thus pulls the leg matched to it across, with a force
+    that does not fade with the distance.
     """
     from scipy.optimize import linear_sum_assignment
 
-    if points.ndim != 3 or points.shape[-1] != 2 or len(tips) != points.shape[0]:
-        raise ValueError(f"tip_matching: points must be [T, P, 2] with one tip list a frame, got {tuple(points.shape)} and {len(tips)} lists")
-    values = []
-    for frame, frame_tips in enumerate(tips):
-        if len(frame_tips) == 0:
-            values.append(points.new_zeros(()))
-            continue
-        frame_tips = frame_tips.to(points.dtype)
-        with torch.no_grad():
-            rows, cols = linear_sum_assignment(torch.cdist(frame_tips, points[frame]).numpy())
-        offsets = frame_tips[rows] - points[frame, cols]
-        distance = (offsets.square().sum(-1) + eps * eps).sqrt() - eps
-        values.append(distance.sum() / image_size)
-    return torch.stack(values)
+    if points.ndim != 3 or points.shape[-1] != 2 or tips.ndim != 3 or tips.shape[0] != points.shape[0] or tips.shape[-1] != 2:
+        raise ValueError(f"tip_matching: points must be [T, P, 2] and tips [T, K, 2], got {tuple(points.shape)} and {tuple(tips.shape)}")
+    tips = tips.to(points.dtype)
+    present = ~torch.isnan(tips[..., 0])  # [T, K]
+    if tips.shape[1] == 0 or not present.any():
+        return points.new_zeros(points.shape[0])
+    filled = torch.where(present[..., None], tips, torch.zeros_like(tips))
+    with torch.no_grad():
+        distances = torch.cdist(filled, points.detach()).numpy()  # [T, K, P]
+    counts = present.sum(1).tolist()
+    match = np.zeros(tips.shape[:2], dtype=np.int64)  # [T, K]: the point matched to each tip (0 for absent tips)
+    for frame, count in enumerate(counts):
+        if count:
+            rows, cols = linear_sum_assignment(distances[frame, :count])  # tips come first in each frame
+            match[frame, rows] = cols
+    matched = points.gather(1, torch.as_tensor(match)[..., None].expand(-1, -1, 2))  # [T, K, 2]
+    distance = ((filled - matched).square().sum(-1) + eps * eps).sqrt() - eps
+    return (distance * present).sum(1) / image_size
 
 
 def exterior_distance_transform(masks: torch.Tensor) -> torch.Tensor:

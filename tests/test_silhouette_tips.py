@@ -56,7 +56,8 @@ def test_tip_matching_by_hand():
     """Two tips, three points: the one-to-one match of least total distance (not each tip's nearest:
     both tips' nearest point is point 0), the left-over point costs nothing, a frame without tips 0."""
     points = torch.tensor([[[10.0, 10.0], [10.0, 20.0], [50.0, 50.0]], [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]], requires_grad=True)
-    tips = [torch.tensor([[10.0, 12.0], [10.0, 9.0]]), torch.zeros(0, 2)]
+    nan = float("nan")
+    tips = torch.tensor([[[10.0, 12.0], [10.0, 9.0]], [[nan, nan], [nan, nan]]])
 
     value = tip_matching(points, tips, image_size=100, eps=1e-6)
 
@@ -70,14 +71,17 @@ def test_tip_matching_by_hand():
     np.testing.assert_allclose(grad[0, 1], [0.0, 0.01], atol=1e-5)
     np.testing.assert_allclose(grad[0, 2], 0.0)
     np.testing.assert_allclose(grad[1], 0.0)
-    with pytest.raises(ValueError, match="one tip list a frame"):
+    with pytest.raises(ValueError, match=r"tips \[T, K, 2\]"):
         tip_matching(points, tips[:1], image_size=100)
+    np.testing.assert_allclose(tip_matching(points, torch.zeros(2, 0, 2), image_size=100).detach().numpy(), 0.0)
 
 
 def test_tip_matching_gradient_against_finite_differences():
     generator = torch.Generator().manual_seed(0)
     points = (torch.rand(3, 6, 2, generator=generator, dtype=torch.float64) * 64).requires_grad_(True)
-    tips = [torch.rand(k, 2, generator=generator, dtype=torch.float64) * 64 for k in (4, 6, 1)]
+    tips = torch.rand(3, 6, 2, generator=generator, dtype=torch.float64) * 64
+    tips[0, 4:] = float("nan")  # 4, 6 and 1 tips
+    tips[2, 1:] = float("nan")
     torch.autograd.gradcheck(lambda p: tip_matching(p, tips, image_size=64, eps=0.5), (points,), eps=1e-6, atol=1e-6)
 
 
@@ -114,8 +118,9 @@ def test_the_tip_term_is_low_for_the_pose_the_target_was_rendered_with_and_price
     front_left, front_right = (TIP_LANDMARKS.index(f"{leg}_hoof") for leg in ("front_left", "front_right"))
     hooves_apart = float((uv[front_left] - uv[front_right]).norm()) / resolution
 
-    assert len(targets.frame_tips()[0]) >= 4
-    assert tips["truth"] < 2.0 * len(targets.frame_tips()[0]) / resolution, tips
+    found = int((~targets.frame_tips()[0, :, 0].isnan()).sum())
+    assert found >= 4 and targets.repeat(3).frame_tips().shape[0] == 3
+    assert tips["truth"] < 2.0 * found / resolution, tips
     assert hooves_apart > 0.15
     assert tips["collapsed"] - tips["truth"] > 0.5 * hooves_apart, (tips, hooves_apart)
 

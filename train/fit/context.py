@@ -19,19 +19,23 @@ class Targets:
     dts: torch.Tensor  # [T, 2, R, R]: outside distance, inside distance (/ R)
     images: torch.Tensor  # [T, R, R, 3] linear RGB
     resolution: int
-    tips: list[torch.Tensor] | None = None  # per frame [K_t, 2] pixels: `silhouette_tips` of the mask (`frame_tips`)
+    tips: torch.Tensor | None = None  # [T, K, 2] pixels, NaN rows past a frame's tips: `silhouette_tips` (`frame_tips`)
 
     def repeat(self, copies: int) -> Targets:
         """The frames `copies` times over ([copies T, ...]), to score that many candidate poses of the clip at once."""
         repeated = (x.repeat((copies,) + (1,) * (x.ndim - 1)) for x in (self.masks, self.dts, self.images))
-        return Targets(*repeated, self.resolution, None if self.tips is None else self.tips * copies)
+        return Targets(*repeated, self.resolution, None if self.tips is None else self.tips.repeat(copies, 1, 1))
 
-    def frame_tips(self) -> list[torch.Tensor]:
-        """The tips of every frame's target silhouette ([K_t, 2] pixels, `ponymitsuba.silhouette_tips`), found once."""
+    def frame_tips(self) -> torch.Tensor:
+        """The tips of every frame's target silhouette [T, K, 2] (pixels, `ponymitsuba.silhouette_tips`; NaN rows
+        past a frame's own), found once."""
         if self.tips is None:
             from ponymitsuba.silhouette_tips import silhouette_tips
 
-            self.tips = [torch.as_tensor(silhouette_tips(mask.numpy() > 0.5), dtype=torch.float32) for mask in self.masks]
+            found = [silhouette_tips(mask.numpy() > 0.5) for mask in self.masks]
+            self.tips = torch.full((len(found), max([len(f) for f in found] + [0]), 2), float("nan"))
+            for frame, tips in enumerate(found):
+                self.tips[frame, : len(tips)] = torch.as_tensor(tips, dtype=torch.float32)
         return self.tips
 
 
