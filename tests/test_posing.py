@@ -247,3 +247,47 @@ def test_lbs_is_weighted_sum_of_transforms():
     ref = torch.einsum("nvk,nkij,nvj->nvi", w, m, v4)[..., :3]
     torch.testing.assert_close(lbs(v, w, m), ref)
     torch.testing.assert_close(lbs(v[0], w[0], m), torch.einsum("vk,nkij,vj->nvi", w[0], m, v4[0])[..., :3])
+
+
+def test_a_symmetric_refinement_moves_mirror_side_joints_as_mirror_images():
+    """`RigRefinement(symmetric=True)` on a mirror-symmetric mesh: whatever the offsets, a leg joint is
+    its partner's mirror image (x negated), the spine keeps x = 0, the skinning weights of mirrored
+    vertices are the partner bones' weights, and an offset already symmetric is used as it is."""
+    from ponymitsuba.rig.skeleton import LEG_PARTNERS, leg_bones, mirror_joints
+
+    generator = torch.Generator().manual_seed(0)
+    points = torch.from_numpy(toy_quadruped())
+    half = points[points[:, 0] > 0]  # the left side; the mesh is it and its mirror image
+    flip = torch.tensor([-1.0, 1.0, 1.0], dtype=F64)
+    vertices = torch.cat([half, half * flip])  # vertex i + n is vertex i mirrored
+    skeleton = build_skeleton(vertices.numpy())
+    partner = mirror_joints(skeleton)
+    base = skeleton.joints
+    assert torch.allclose(base, base[partner] * flip, atol=1e-9)  # the heuristic skeleton of a symmetric mesh is symmetric
+    assert sorted(partner) == list(range(skeleton.num_joints)) and partner != list(range(skeleton.num_joints))
+
+    rig = RigRefinement(skeleton, mode="public", dtype=F64, symmetric=True)
+    with torch.no_grad():
+        rig.joint_offsets.normal_(0, 0.05, generator=generator)
+    joints = rig.joints()
+    torch.testing.assert_close(joints, joints[partner] * flip, rtol=0, atol=1e-9)
+    spine = [j for j in range(skeleton.num_joints) if partner[j] == j]
+    torch.testing.assert_close(joints[spine, 0], base[spine, 0], rtol=0, atol=1e-12)
+    weights = rig.weights(vertices)
+    bone_partner = list(range(skeleton.num_bones))
+    for leg, other in LEG_PARTNERS.items():
+        for bone, other_bone in zip(leg_bones(leg), leg_bones(other)):
+            bone_partner[bone] = other_bone
+    n = len(half)
+    torch.testing.assert_close(weights[n:], weights[:n][:, bone_partner], rtol=0, atol=1e-9)
+
+    symmetric = 0.5 * (rig.joint_offsets + rig.joint_offsets[..., partner, :] * flip)
+    free = RigRefinement(skeleton, mode="public", dtype=F64)
+    with torch.no_grad():
+        free.joint_offsets.copy_(symmetric)
+        rig.joint_offsets.copy_(symmetric)
+    torch.testing.assert_close(rig.joints(), free.joints(), rtol=0, atol=1e-12)
+    assert rig.regulariser().item() == pytest.approx(free.regulariser().item())
+    with torch.no_grad():
+        free.joint_offsets.normal_(0, 0.05, generator=generator)
+    assert (free.joints() - free.joints()[partner] * flip).abs().max() > 0.01  # free, the sides differ

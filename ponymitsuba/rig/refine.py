@@ -22,6 +22,9 @@ class RigRefinement(torch.nn.Module):
             -> offsets (N, J, 3); () for one instance.
         learn_temperature: whether the log temperature is a parameter.
         dtype: parameter dtype.
+        symmetric: keep the refinement left-right symmetric (the offsets are used through their mirror-
+            symmetric part, `symmetric_offsets`): an animal's left and right legs have one length, and a
+            rig free to make them differ fits the mirror image of a clip's legs as well as the clip.
     """
 
     def __init__(
@@ -32,6 +35,7 @@ class RigRefinement(torch.nn.Module):
         batch_shape: Sequence[int] = (),
         learn_temperature: bool = True,
         dtype: torch.dtype = torch.float32,
+        symmetric: bool = False,
     ):
         super().__init__()
         if mode not in DEFAULT_TEMPERATURE:
@@ -41,15 +45,29 @@ class RigRefinement(torch.nn.Module):
         tau = DEFAULT_TEMPERATURE[mode] if temperature is None else float(temperature)
         self.register_buffer("base_joints", skeleton.joints.to(dtype).clone())
         self.joint_offsets = torch.nn.Parameter(torch.zeros(tuple(batch_shape) + (skeleton.num_joints, 3), dtype=dtype))
+        self.mirror = None  # [J] the mirror's joint permutation, where the refinement is symmetric
+        if symmetric:
+            from ponymitsuba.rig.skeleton import mirror_joints
+
+            self.mirror = torch.tensor(mirror_joints(skeleton), dtype=torch.long)
         log_tau = torch.full(tuple(batch_shape), math.log(tau), dtype=dtype)
         if learn_temperature:
             self.log_temperature = torch.nn.Parameter(log_tau)
         else:
             self.register_buffer("log_temperature", log_tau)
 
+    def symmetric_offsets(self) -> torch.Tensor:
+        """(..., J, 3) the offsets in use: as learnt, or (`symmetric`) their mirror-symmetric part
+        0.5 (O + M O[mirror]), M = diag(-1, 1, 1) (the SPEC frame's left is +x), so a joint and its
+        partner move as mirror images and a spine joint keeps its x."""
+        if self.mirror is None:
+            return self.joint_offsets
+        flip = self.joint_offsets.new_tensor([-1.0, 1.0, 1.0])
+        return 0.5 * (self.joint_offsets + self.joint_offsets[..., self.mirror, :] * flip)
+
     def joints(self) -> torch.Tensor:
-        """(..., J, 3) refined rest joints = heuristic joints + offsets."""
-        return self.base_joints + self.joint_offsets
+        """(..., J, 3) refined rest joints = heuristic joints + offsets (`symmetric_offsets`)."""
+        return self.base_joints + self.symmetric_offsets()
 
     def temperature(self) -> torch.Tensor:
         return self.log_temperature.exp()
@@ -71,8 +89,8 @@ class RigRefinement(torch.nn.Module):
         return skinning_weights(rest_vertices, joints, self.skeleton, tau, self.mode)
 
     def regulariser(self) -> torch.Tensor:
-        """Mean squared joint offset (pulls the joints towards the heuristic ones)."""
-        return (self.joint_offsets ** 2).mean()
+        """Mean squared joint offset in use (pulls the joints towards the heuristic ones)."""
+        return (self.symmetric_offsets() ** 2).mean()
 
     def pose(
         self,
@@ -96,4 +114,4 @@ class RigRefinement(torch.nn.Module):
                     root_format=root_format, rotation_format=rotation_format)
 
     def extra_repr(self) -> str:
-        return f"mode={self.mode!r}, joints={tuple(self.joint_offsets.shape)}"
+        return f"mode={self.mode!r}, joints={tuple(self.joint_offsets.shape)}, symmetric={self.mirror is not None}"

@@ -122,6 +122,20 @@ def leg_bones(leg: int) -> tuple[int, int, int]:
     return foot_bone(leg), mid_bone(leg), top_bone(leg)
 
 
+#: each leg's mirror-side partner (left <-> right), indices into LEG_NAMES
+LEG_PARTNERS = {FRONT_LEFT: FRONT_RIGHT, FRONT_RIGHT: FRONT_LEFT, BACK_LEFT: BACK_RIGHT, BACK_RIGHT: BACK_LEFT}
+
+
+def mirror_joints(skeleton: Skeleton) -> list[int]:
+    """The joint permutation [J] of the left-right mirror: each leg joint's partner on the other side (the end
+    joint of the partner leg's bone of the same place), every other joint (the spine's) itself."""
+    partner = list(range(skeleton.num_joints))
+    for leg, other in LEG_PARTNERS.items():
+        for bone, other_bone in zip(leg_bones(leg), leg_bones(other)):
+            partner[int(skeleton.bones[bone][1])] = int(skeleton.bones[other_bone][1])
+    return partner
+
+
 def _spine_topology() -> tuple[list[tuple[int, int]], list[int], list[str]]:
     half = NUM_SPINE_BONES // 2
     bones, parents, names = [], [], []

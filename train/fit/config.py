@@ -179,6 +179,11 @@ class FitConfig:
     """Regulariser of the joint offsets (mean squared offset from the heuristic joints)."""
     refine_rig: bool = True
     """Optimise joint offsets and skinning temperature."""
+    symmetric_rig: bool = False
+    """Keep the refined rig left-right symmetric (`RigRefinement(symmetric=True)`): a joint and its mirror-side
+    partner move as mirror images and the spine stays on the midline. Free, the refinement has made a fit's
+    left and right legs differ by up to a fifth of the body's size, which lets a fit with the legs' sides
+    exchanged match the silhouettes as well as the right one."""
     proportions: bool | None = None
     """Optimise a scale per body axis of the instance; None: only for the built-in animal."""
     frames: int | None = None

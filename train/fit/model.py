@@ -16,7 +16,7 @@ class ClipModel(torch.nn.Module):
     and (`roughness` given: the "pbr" fit with the principled BSDF) the BSDF's roughness."""
 
     def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0, roughness: float | None = None,
-                 tail_strand=None, tail_max_angle_deg: float | None = None):
+                 tail_strand=None, tail_max_angle_deg: float | None = None, symmetric_rig: bool = False):
         from ponymitsuba.rig.refine import RigRefinement
         from ponymitsuba.rig.skeleton import TAIL_TIP
 
@@ -29,7 +29,7 @@ class ClipModel(torch.nn.Module):
         self.root_rotation = torch.nn.Parameter(torch.zeros(frames, 3))  # axis-angle
         self.root_translation = torch.nn.Parameter(torch.zeros(frames, 3))
         self.articulation = torch.nn.Parameter(torch.zeros(frames, instance.skeleton.num_bones, 3))  # raw, constraint map
-        self.rig = RigRefinement(instance.skeleton, mode="public", learn_temperature=refine)
+        self.rig = RigRefinement(instance.skeleton, mode="public", learn_temperature=refine, symmetric=symmetric_rig)
         self.rig.joint_offsets.requires_grad_(refine)
         self.tail_strand = None  # bool [V]: the fit mesh's vertices bound to the tail bone alone (`rig.tail`)
         if tail_strand is not None:  # a `rig.tail.TailStrand`: the tail bone pivots where the strand leaves the body

@@ -157,7 +157,7 @@ class _Run:
     def new_model(self, root_rotation: torch.Tensor, root_translation: torch.Tensor) -> ClipModel:
         model = ClipModel(self.ctx.instance, self.ctx.frames, self.cfg.refine_rig, self.ctx.proportions, self.cfg.max_angle_deg,
                           roughness=self.cfg.pbr.roughness if self.cfg.fits_roughness else None, tail_strand=self.ctx.tail_strand,
-                          tail_max_angle_deg=self.ctx.tail_max_angle_deg)
+                          tail_max_angle_deg=self.ctx.tail_max_angle_deg, symmetric_rig=self.cfg.symmetric_rig)
         with torch.no_grad():
             model.root_rotation.copy_(root_rotation)
             model.root_translation.copy_(root_translation)
