@@ -161,12 +161,12 @@ class FitConfig:
     pbr: PbrOptions = field(default_factory=PbrOptions)
     """Options of the "pbr" shading (`scenes.pbr.PbrOptions`: integrator, bsdf, roughness, envmap, ...),
     e.g. `--set shading=pbr --set pbr.bsdf=principled`; unused under "shading"."""
-    tip_weight: float = 0.0
+    tip_weight: float = 0.05
     """Weight of the tip term (`objective.tip_term`, per frame): the tips of the target silhouette (`silhouette_tips`:
     hooves, a streaming tail's tip) matched one to one to the mesh's projected hooves, nose and tail tip, summed
     distances in crop widths. A leg laid on its partner's silhouette leg, or a tail hidden in the rump, leaves a
     target tip unmatched, which the mask terms hardly price (a thin part has few pixels, little depth). It is part
-    of every loss the fit scores by (the stages, the searches, the finalists). 0: off."""
+    of every loss the fit scores by (the stages, the searches, the finalists). 0: off (the fit before 2026-12-21's evening)."""
     smooth_weight: float = 1.0
     """Temporal smoothness of the root pose and of the articulation velocities."""
     max_angle_deg: float = 90.0
@@ -179,11 +179,11 @@ class FitConfig:
     """Regulariser of the joint offsets (mean squared offset from the heuristic joints)."""
     refine_rig: bool = True
     """Optimise joint offsets and skinning temperature."""
-    symmetric_rig: bool = False
+    symmetric_rig: bool = True
     """Keep the refined rig left-right symmetric (`RigRefinement(symmetric=True)`): a joint and its mirror-side
     partner move as mirror images and the spine stays on the midline. Free, the refinement has made a fit's
     left and right legs differ by up to a fifth of the body's size, which lets a fit with the legs' sides
-    exchanged match the silhouettes as well as the right one."""
+    exchanged match the silhouettes as well as the right one. Off: the fit before 2026-12-21's evening."""
     proportions: bool | None = None
     """Optimise a scale per body axis of the instance; None: only for the built-in animal."""
     frames: int | None = None
