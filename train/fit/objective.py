@@ -94,6 +94,8 @@ def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, 
     articulation of `candidates` [C, T, 20, 3], rendered on the search mesh (`FitConfig.search_faces`) where there is one."""
     frames = candidates.shape[1]
     weights = model.weights(ctx.rest)
+    if ctx.cfg.tip_weight > 0:
+        targets.frame_tips()  # found once on the clip's frames, then repeated with them
     costs = []
     for start in range(0, len(candidates), chunk):
         raw = candidates[start : start + chunk]
