@@ -237,7 +237,7 @@ def tip_matching(points: torch.Tensor, tips: torch.Tensor, image_size: int, eps:
         raise ValueError(f"tip_matching: points must be [T, P, 2] and tips [T, K, 2], got {tuple(points.shape)} and {tuple(tips.shape)}")
     tips = tips.to(points.dtype)
     present = ~torch.isnan(tips[..., 0])  # [T, K]
-    if tips.shape[1] == 0 or not present.any():
+    if not present.any():  # also no tips at all (K = 0)
         return points.new_zeros(points.shape[0])
     filled = torch.where(present[..., None], tips, torch.zeros_like(tips))
     with torch.no_grad():

@@ -24,10 +24,9 @@ __all__ = ["silhouette_tips"]
 _STEPS = ((0, 1, 1.0), (1, 0, 1.0), (1, 1, np.sqrt(2.0)), (1, -1, np.sqrt(2.0)))
 
 
-def _geodesic(mask: np.ndarray, sources: list[int]) -> np.ndarray:
-    """Geodesic distance (pixels, 8-connected) inside `mask` [H, W] from the flat pixel indices `sources`; inf outside."""
+def _pixel_graph(mask: np.ndarray):
+    """The 8-connected graph of the pixels of `mask` [H, W] (sparse [H W, H W], edge lengths 1 and sqrt 2)."""
     from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
 
     h, w = mask.shape
     index = np.arange(h * w).reshape(h, w)
@@ -40,9 +39,15 @@ def _geodesic(mask: np.ndarray, sources: list[int]) -> np.ndarray:
         cols.append(index[r0 + dr:r1 + dr, c0 + dc:c1 + dc][both])
         weights.append(np.full(int(both.sum()), length))
     rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
-    graph = coo_matrix((weights, (rows, cols)), shape=(h * w, h * w)).tocsr()
-    distance = dijkstra(graph, directed=False, indices=sources, min_only=True)
-    return np.where(mask.reshape(-1), distance, np.inf).reshape(h, w)
+    return coo_matrix((weights, (rows, cols)), shape=(h * w, h * w)).tocsr()
+
+
+def _geodesic(graph, inside: np.ndarray, sources: list[int]) -> np.ndarray:
+    """Geodesic distance [H W] (pixels) over `graph` (`_pixel_graph`) from the flat pixel indices `sources`;
+    inf outside the mask (`inside`, [H W] bool)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    return np.where(inside, dijkstra(graph, directed=False, indices=sources, min_only=True), np.inf)
 
 
 def silhouette_tips(mask: np.ndarray, min_reach: float = 1.5, core_depth: float = 0.5, max_tips: int = 8) -> np.ndarray:
@@ -64,7 +69,8 @@ def silhouette_tips(mask: np.ndarray, min_reach: float = 1.5, core_depth: float 
     depth = ndimage.distance_transform_edt(solid)
     half_thickness = float(depth.max())
     core = np.flatnonzero(depth.reshape(-1) >= core_depth * half_thickness).tolist()
-    from_core = _geodesic(solid, core).reshape(-1)
+    graph, inside = _pixel_graph(solid), solid.reshape(-1)  # built once: every geodesic below runs on it
+    from_core = _geodesic(graph, inside, core)
     distance = from_core.copy()  # to the core and every pixel taken so far
     tips = []
     for _ in range(4 * max_tips):
@@ -72,7 +78,7 @@ def silhouette_tips(mask: np.ndarray, min_reach: float = 1.5, core_depth: float 
         far = int(np.argmax(reach))
         if reach[far] < min_reach * half_thickness or len(tips) == max_tips:
             break
-        around = _geodesic(solid, [far]).reshape(-1)
+        around = _geodesic(graph, inside, [far])
         # An end is the farthest point from the core of its neighbourhood; a point on the flank of a
         # long protrusion (the outside of a curved tail's bend) is far from every source yet not an end.
         if from_core[far] >= from_core[around <= half_thickness].max() - 1e-6:
