@@ -690,3 +690,134 @@ def test_bone_search_on_the_search_mesh_finds_the_same_leg_pose():
     found = model.to_angles(model.articulation.detach())
     np.testing.assert_allclose(np.degrees(found[:, hip, 0].numpy()), -35.0, atol=0.5)
     np.testing.assert_allclose(np.degrees(found[:, knee, 0].numpy()), 25.0, atol=0.5)
+
+
+def _crossing_legs(frames):
+    """Euler angles [T, 20, 3]: each pair's legs swinging past each other (one forward, one back)."""
+    import math
+
+    import torch
+
+    from ponymitsuba.rig.skeleton import BACK_LEFT, BACK_RIGHT, FRONT_LEFT, FRONT_RIGHT, mid_bone
+
+    angles = torch.zeros(frames, 20, 3)
+    for t in range(frames):
+        swing = math.radians(-35.0 + 20.0 * t)
+        angles[t, mid_bone(FRONT_LEFT), 0], angles[t, mid_bone(FRONT_RIGHT), 0] = swing, -swing
+        angles[t, mid_bone(BACK_LEFT), 0], angles[t, mid_bone(BACK_RIGHT), 0] = -0.8 * swing, 0.8 * swing
+    return angles
+
+
+def test_the_shading_tells_a_leg_pair_from_its_exchange_and_choose_leg_sides_takes_the_right_side():
+    """In a side view the legs of a pair exchanged cast nearly the same silhouette; where they
+    cross, the shading differs. `choose_leg_sides` keeps, per frame, the side whose shading is
+    closer: a model with both pairs on the wrong side takes each pair's six bones from the copy
+    with that pair exchanged back, and nothing else."""
+    import copy
+
+    import torch
+
+    from ponymitsuba.rig.skeleton import leg_bones
+    from ponymitsuba.train.fit import Targets, choose_leg_sides, mirrored_legs, render_clip, shading_costs
+    from ponymitsuba.train.fit.searches import LEG_PAIRS
+
+    resolution, frames = 96, 4
+    ctx, model = _side_view(FitConfig(), resolution, frames)
+    with torch.no_grad():
+        model.light_direction.copy_(torch.tensor([0.6, 0.5, 0.4]))  # from the near side, above
+        truth = model.to_raw(_crossing_legs(frames))
+        image = render_clip(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(truth)), resolution, True, seed=3, spp=32)
+    alpha = image[..., 3]
+    masks = _mask_targets(alpha)
+    targets = Targets(masks.masks, masks.dts, image[..., :3] / alpha.clamp(min=1e-3)[..., None] * masks.masks[..., None], resolution)
+    right, wrong = copy.deepcopy(model), copy.deepcopy(model)
+    with torch.no_grad():
+        right.articulation.copy_(truth)
+        wrong.articulation.copy_(mirrored_legs(truth, ("front", "back")))
+        for kind in ("ssim", "l1"):
+            ctx.cfg.leg_side_kind = kind
+            right_cost, wrong_cost = shading_costs(ctx, right, targets, 5), shading_costs(ctx, wrong, targets, 5)
+            assert (right_cost * 1.5 < wrong_cost).all(), (kind, right_cost, wrong_cost)
+    ctx.cfg.leg_side_kind = "ssim"
+    exchanged = {}
+    for pair in LEG_PAIRS:
+        exchanged[pair] = copy.deepcopy(wrong)
+        with torch.no_grad():
+            exchanged[pair].articulation.copy_(mirrored_legs(wrong.articulation.detach(), (pair,)))
+    before = wrong.articulation.detach().clone()
+    chosen = choose_leg_sides(ctx, wrong, targets, 5, exchanged=exchanged)
+    assert chosen == {"front": [1] * frames, "back": [1] * frames}
+    torch.testing.assert_close(wrong.articulation.detach(), truth)
+    legs = [bone for pair in LEG_PAIRS.values() for leg in pair for bone in leg_bones(leg)]
+    others = [bone for bone in range(20) if bone not in legs]
+    torch.testing.assert_close(wrong.articulation.detach()[:, others], before[:, others])
+
+
+def test_choose_leg_sides_changes_side_only_where_the_shading_pays_for_the_switch(monkeypatch):
+    """With `leg_side_switch_cost` a frame whose shading prefers the other side by less than the
+    cost of two changes keeps its neighbours' side; with cost 0 every frame chooses alone. Only the
+    chosen frames' bones of that pair are taken."""
+    import torch
+
+    from ponymitsuba.rig.skeleton import leg_bones
+    from ponymitsuba.train.fit import choose_leg_sides, searches
+    from ponymitsuba.train.fit.searches import LEG_PAIRS
+
+    frames = 5
+    ctx, model = _side_view(FitConfig(leg_side_switch_cost=0.1), 32, frames)
+    other = _side_view(FitConfig(), 32, frames)[1]
+    with torch.no_grad():
+        model.articulation.copy_(torch.randn(frames, 20, 3, generator=torch.Generator().manual_seed(0)))
+        other.articulation.copy_(torch.randn(frames, 20, 3, generator=torch.Generator().manual_seed(1)))
+    own = torch.tensor([0.5, 0.5, 0.5, 0.5, 0.5])
+    exchanged_cost = torch.tensor([0.6, 0.45, 0.6, 0.2, 0.2])  # frame 1 prefers the exchange by 0.05, frames 3-4 by 0.3
+    monkeypatch.setattr(searches, "shading_costs", lambda ctx, m, targets, seed: own if m is model else exchanged_cost)
+    before = model.articulation.detach().clone()
+    assert choose_leg_sides(ctx, model, None, 0, exchanged={"back": other}) == {"back": [0, 0, 0, 1, 1]}
+    bones = [bone for leg in LEG_PAIRS["back"] for bone in leg_bones(leg)]
+    after = model.articulation.detach()
+    torch.testing.assert_close(after[3:, bones], other.articulation.detach()[3:, bones])
+    rest = [bone for bone in range(20) if bone not in bones]
+    torch.testing.assert_close(after[:, rest], before[:, rest])
+    torch.testing.assert_close(after[:3], before[:3])
+    ctx.cfg.leg_side_switch_cost = 0.0
+    assert choose_leg_sides(ctx, model, None, 0, exchanged={"back": other}) == {"back": [0, 1, 0, 1, 1]}
+
+
+def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_choice(fitted, tmp_path, monkeypatch):
+    """`leg_side_steps`: after the race, a copy of the winner per leg pair (front, back), that pair
+    exchanged, makes that many fine steps with its own Adam while the winner makes as many of its
+    own fine stage; the choice per pair and frame is logged, the time under `leg_sides`, and the
+    progress bar counts the copies' steps. Without steps after the race it is refused."""
+    import torch
+
+    from ponymitsuba.train.fit import Optimiser, run_length
+
+    root, mesh, _ = fitted
+    runs = []
+    run = Optimiser.run
+
+    def recording(self, model, params, steps, targets, *args, **kwargs):
+        runs.append((steps, targets.resolution, id(params) if isinstance(params, torch.optim.Optimizer) else None, id(model)))
+        return run(self, model, params, steps, targets, *args, **kwargs)
+
+    monkeypatch.setattr(Optimiser, "run", recording)
+    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
+                    coarse_steps=2, fine_steps=6, fine_race_steps=2, leg_side_steps=3, coarse_candidates=1, bone_search=False, leg_swaps=False,
+                    tail_root_search=False, propagate_reach=0)
+    log = fit_clip(root / "clip", mesh, tmp_path / "sides", cfg, show_progress=False)["search"]
+    fine = [r for r in runs if r[1] == 48]
+    assert [r[0] for r in fine] == [2, 3, 3, 3, 1]  # the race, the two copies, the winner's 3 and its rest
+    winner = fine[0][3]
+    assert fine[1][3] != winner and fine[2][3] != winner and fine[1][3] != fine[2][3]
+    assert fine[3][3] == winner and fine[3][2] == fine[0][2] == fine[4][2]  # the winner's own Adam throughout
+    assert fine[1][2] is None and fine[2][2] is None  # each copy: a new Adam
+    frames = len(json.loads((tmp_path / "sides" / "poses.json").read_text())["frames"])
+    assert [sorted(entry) for entry in log["leg_sides"]] == [["back", "front"]]
+    assert all(len(choice) == frames and set(choice) <= {0, 1} for choice in log["leg_sides"][0].values())
+    assert log["seconds"]["leg_sides"] > 0
+    assert sum(r[0] for r in runs) == run_length(cfg)
+    for bad in ({"leg_side_steps": 3, "fine_race_steps": 0}, {"leg_side_steps": 3, "fine_race_steps": 120}, {"leg_side_steps": -1},
+                {"leg_side_kind": "l3"}, {"leg_side_switch_cost": -0.1}):
+        with pytest.raises(InputError, match=next(iter(bad)) if "fine_race_steps" not in bad else "leg_side_steps"):
+            fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)

@@ -74,12 +74,14 @@ from ponymitsuba.train.fit.searches import (
     TAIL_BONE,
     TAIL_ROOT_OFFSETS,
     bone_search_groups,
+    choose_leg_sides,
     library_motions,
     mirrored_legs,
     pose_library,
     propagate_parts,
     search_bones,
     search_tail_root,
+    shading_costs,
     smooth_choice,
     swap_legs_where_better,
 )
@@ -87,8 +89,8 @@ from ponymitsuba.train.fit.searches import (
 __all__ = [
     "BONE_SEARCH_GROUPS", "LEG_SWAPS", "PROPAGATED_PARTS", "SPLIT_TAIL_BONE_SEARCH_GROUPS", "TAIL_BONE", "TAIL_ROOT_OFFSETS",
     "ClipModel", "FitConfig", "FitContext", "Optimiser", "SeedStream", "Targets",
-    "bone_search_groups", "clip_loss", "clip_targets", "crop_fov", "depth_flipped_root", "fit_clip", "fit_once", "frame_costs",
+    "bone_search_groups", "choose_leg_sides", "clip_loss", "clip_targets", "crop_fov", "depth_flipped_root", "fit_clip", "fit_once", "frame_costs",
     "full_frame_overlay", "image_terms", "initial_albedo", "library_motions", "mirrored_legs", "pose_library",
     "prepare_fit_instance", "propagate_parts", "render_clip", "run_length", "run_seed", "score", "search_bones",
-    "search_tail_root", "search_widths", "smooth_choice", "stage_params", "swap_legs_where_better", "write_outputs",
+    "search_tail_root", "search_widths", "shading_costs", "smooth_choice", "stage_params", "swap_legs_where_better", "write_outputs",
 ]

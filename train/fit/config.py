@@ -71,6 +71,23 @@ class FitConfig:
     """Weight of the squared change between frames of the legs' angles (radians) when the exchanges
     are chosen, over the whole clip by dynamic programming (`smooth_choice`): a leg keeps its side
     unless the image pays for the jump. 0: each frame chooses its own exchange."""
+    leg_side_steps: int = 0
+    """After the finalists' race, test the other side of each leg pair: the winner with its front
+    (then its back) legs exchanged in every frame (`mirrored_legs`) is fitted this many fine steps
+    while the winner makes as many of its own, and each frame then keeps the side whose render
+    matches the frame's shading better (`leg_side_kind`), chosen over the clip with
+    `leg_side_switch_cost` per change of side (`searches.choose_leg_sides`). The two sides cast
+    nearly the same silhouette; where the legs cross, the near leg's edges over the far one are in
+    the shading, and the exchanged start needs these steps to settle before it can be compared.
+    Needs fine steps after the race (`fine_race_steps` below `fine_steps`, or `finish_finalists`
+    off). 0: off."""
+    leg_side_kind: str = "ssim"
+    """The image distance (`losses.image_loss` kind, linear colours, on the solid overlap of the
+    render and the frame) by which `leg_side_steps` compares the sides."""
+    leg_side_switch_cost: float = 0.05
+    """What a change of side between two frames costs when `leg_side_steps` chooses the sides over
+    the clip, in `leg_side_kind`'s units: a side that one frame's shading prefers by less stays
+    with its neighbours'. 0: each frame chooses alone."""
     propagate_reach: int = 3
     """Halfway through and at the end of the coarse stage, try in every frame each part's angles
     (the tail, each leg: all its bones and axes) from the frames up to this many away, and keep
@@ -209,6 +226,17 @@ class FitConfig:
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
         if not (self.tip_weight >= 0 and math.isfinite(self.tip_weight)):
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
+        if int(self.leg_side_steps) < 0:
+            raise InputError(f"fit: leg_side_steps must be >= 0, got {self.leg_side_steps}")
+        if int(self.leg_side_steps) > 0 and self.finish_finalists and (self.fine_race_steps <= 0 or self.fine_race_steps >= self.fine_steps):
+            raise InputError(f"fit: leg_side_steps needs fine steps after the finalists' race: fine_race_steps between 1 and fine_steps - 1 "
+                             f"(got {self.fine_race_steps} of {self.fine_steps}), or finish_finalists off")
+        if not (self.leg_side_switch_cost >= 0 and math.isfinite(self.leg_side_switch_cost)):
+            raise InputError(f"fit: leg_side_switch_cost must be >= 0, got {self.leg_side_switch_cost}")
+        from ponymitsuba.losses import IMAGE_LOSS_KINDS
+
+        if self.leg_side_kind not in IMAGE_LOSS_KINDS:
+            raise InputError(f"fit: leg_side_kind must be one of {IMAGE_LOSS_KINDS}, got {self.leg_side_kind!r}")
         if int(self.library_motions) < 1:
             raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
         if self.search_faces is not None and int(self.search_faces) < 100:

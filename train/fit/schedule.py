@@ -39,6 +39,7 @@ class SeedStream(IntEnum):
     FINALIST_SCORE = 17
     POLISH_BONE_SEARCH = 19
     PROPAGATE = 23
+    LEG_SIDES = 29
     RESTART_SCORE = 23  # an alias of PROPAGATE (see the class docstring)
 
 
@@ -114,7 +115,14 @@ def run_length(cfg: FitConfig) -> int:
     finalist_count += finalist_reruns(cfg)
     raced = race_steps(cfg) if cfg.finish_finalists else 0
     fine = finalist_count * raced + cfg.fine_steps - raced + cfg.polish_steps
+    if cfg.leg_side_steps > 0 and raced < cfg.fine_steps:  # a copy per leg pair (`_Run.leg_sides`)
+        fine += len(searches.LEG_PAIRS) * side_steps(cfg, raced)
     return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + fine
+
+
+def side_steps(cfg: FitConfig, done: int) -> int:
+    """Fine steps of each leg-side test (`FitConfig.leg_side_steps`) after `done` of the winner's fine steps: at most what is left."""
+    return max(0, min(int(cfg.leg_side_steps), cfg.fine_steps - done))
 
 
 def race_steps(cfg: FitConfig) -> int:
@@ -151,7 +159,7 @@ class _Run:
     def __init__(self, ctx: FitContext, bar):
         self.ctx, self.cfg = ctx, ctx.cfg
         self.steps = Optimiser(ctx, bar)
-        self.log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "seconds": {}}
+        self.log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": [], "seconds": {}}
         self.clock = PhaseClock(self.log["seconds"])
 
     def new_model(self, root_rotation: torch.Tensor, root_translation: torch.Tensor) -> ClipModel:
@@ -238,6 +246,24 @@ class _Run:
             if cfg.propagate_reach > 0:
                 moves["propagated"].append(self.search("propagate", searches.propagate_parts, candidate, ctx.fine, SeedStream.PROPAGATE))
 
+    def leg_sides(self, model: ClipModel, fine: FineStage, moves: dict) -> None:
+        """The test of each leg pair's other side (`FitConfig.leg_side_steps`): a copy of `model` per
+        pair with the pair exchanged, fitted as many fine steps as `model` makes of its own fine
+        stage meanwhile, then each frame's side chosen by the shading (`searches.choose_leg_sides`)."""
+        cfg, ctx = self.cfg, self.ctx
+        steps = side_steps(cfg, fine.steps)
+        exchanged = {}
+        for pair in searches.LEG_PAIRS:
+            other = self.new_model(model.root_rotation.detach(), model.root_translation.detach())
+            other.load_state_dict(model.state_dict())
+            with torch.no_grad():
+                other.articulation.copy_(searches.mirrored_legs(model.articulation.detach(), (pair,)))
+            self.steps.run(other, stage_params(other, True, ctx.shade, cfg, lr=cfg.fine_lr), steps, ctx.fine, True, ctx.shade)
+            exchanged[pair] = other
+        self.clock.lap("leg_sides")
+        fine.step(steps)
+        moves["leg_sides"].append(self.search("leg_sides", partial(searches.choose_leg_sides, exchanged=exchanged), model, ctx.fine, SeedStream.LEG_SIDES))
+
     def polish(self, candidate: ClipModel, moves: dict) -> None:
         """The optional polish after the fine stage: a bone search at the fine size, then `polish_steps` steps."""
         cfg, ctx = self.cfg, self.ctx
@@ -261,7 +287,7 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     first = {name: value.detach().clone() for name, value in finalists[0].state_dict().items()} if reruns else None
     for rank in range(len(finalists) + reruns):
         candidate = finalists[rank] if rank < len(finalists) else run.rerun(first)
-        moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": []}
+        moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": []}
         run.coarse(candidate, moves)
         fine = FineStage(run, candidate)
         if cfg.finish_finalists:
@@ -274,6 +300,8 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
                                      "loss": loss, "fine_steps": fine.steps})
     _, chosen, model, moves, fine = min(finished, key=lambda item: item[:2])
     if not raced_whole:  # the winner of the race (or, with finish_finalists off, of the coarse stage) goes on
+        if cfg.leg_side_steps > 0:
+            run.leg_sides(model, fine, moves)
         fine.step(cfg.fine_steps - fine.steps)
         run.polish(model, moves)
     run.log.update(moves)  # the searches' choices of the finalist that was written

@@ -75,6 +75,43 @@ def swap_legs_where_better(ctx: FitContext, model: ClipModel, targets: Targets, 
     return choice.tolist()
 
 
+_SIDE_SPP = 16  # the sides differ by a few edge pixels: a smooth image, not a quick ranking
+
+
+def shading_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int) -> torch.Tensor:
+    """[T] per frame, how far the model's shaded render is from the frame's colours: `losses.image_loss`
+    of kind `FitConfig.leg_side_kind` (linear colours) on the solid overlap of render and target."""
+    from ponymitsuba import losses
+    from ponymitsuba.train.fit.objective import render_clip
+
+    image = render_clip(ctx, model, model.vertices(ctx.rest), targets.resolution, True, seed, spp=_SIDE_SPP)  # [T, R, R, 4]
+    overlap = losses.solid_overlap(image[..., 3], targets.masks)
+    return losses.image_loss(image[..., :3].permute(0, 3, 1, 2), targets.images.permute(0, 3, 1, 2), image[..., 3], targets.masks,
+                             kind=ctx.cfg.leg_side_kind, space="linear", region="mask", normalise="region", weight=overlap)
+
+
+@torch.no_grad()
+def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, exchanged: dict[str, ClipModel]) -> dict[str, list[int]]:
+    """Per leg pair, the side of each frame: `model`'s own (0) or that of `exchanged[pair]` (1), the
+    model with the pair's legs exchanged and then fitted as long as `model` since (`leg_side_steps`).
+    Chosen over the clip by the frames' shading distances (`shading_costs`) plus
+    `leg_side_switch_cost` per change of side (`smooth_choice`); the chosen frames take the
+    exchanged model's angles of the pair's six bones. Returns the choice per pair."""
+    own = shading_costs(ctx, model, targets, seed)  # [T]
+    frames = own.shape[0]
+    sides = torch.eye(2, dtype=own.dtype)[:, None].expand(2, frames, 2)  # a change of side: squared distance 2
+    chosen = {}
+    for pair, other in exchanged.items():
+        costs = torch.stack([own, shading_costs(ctx, other, targets, seed)])  # [2, T]
+        choice = smooth_choice(costs, sides, ctx.cfg.leg_side_switch_cost / 2.0)  # [T]
+        bones = [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
+        frames_taken = choice.nonzero().flatten()
+        for bone in bones:
+            model.articulation[frames_taken, bone] = other.articulation[frames_taken, bone]
+        chosen[pair] = choice.tolist()
+    return chosen
+
+
 # --------------------------------------------------------------------------- grid search of bone groups
 
 # Grid searches over the angles (degrees) of bone groups that gradient descent
