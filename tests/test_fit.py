@@ -746,7 +746,8 @@ def test_the_shading_tells_a_leg_pair_from_its_exchange_and_choose_leg_sides_tak
             exchanged[pair].articulation.copy_(mirrored_legs(wrong.articulation.detach(), (pair,)))
     before = wrong.articulation.detach().clone()
     chosen = choose_leg_sides(ctx, wrong, targets, 5, exchanged=exchanged)
-    assert chosen == {"front": [1] * frames, "back": [1] * frames}
+    assert {pair: entry["choice"] for pair, entry in chosen.items()} == {"front": [1] * frames, "back": [1] * frames}
+    assert all(torch.tensor(entry["exchanged"]).lt(torch.tensor(entry["own"])).all() for entry in chosen.values())
     torch.testing.assert_close(wrong.articulation.detach(), truth)
     legs = [bone for pair in LEG_PAIRS.values() for leg in pair for bone in leg_bones(leg)]
     others = [bone for bone in range(20) if bone not in legs]
@@ -773,7 +774,7 @@ def test_choose_leg_sides_changes_side_only_where_the_shading_pays_for_the_switc
     exchanged_cost = torch.tensor([0.6, 0.45, 0.6, 0.2, 0.2])  # frame 1 prefers the exchange by 0.05, frames 3-4 by 0.3
     monkeypatch.setattr(searches, "shading_costs", lambda ctx, m, targets, seed: own if m is model else exchanged_cost)
     before = model.articulation.detach().clone()
-    assert choose_leg_sides(ctx, model, None, 0, exchanged={"back": other}) == {"back": [0, 0, 0, 1, 1]}
+    assert choose_leg_sides(ctx, model, None, 0, exchanged={"back": other})["back"]["choice"] == [0, 0, 0, 1, 1]
     bones = [bone for leg in LEG_PAIRS["back"] for bone in leg_bones(leg)]
     after = model.articulation.detach()
     torch.testing.assert_close(after[3:, bones], other.articulation.detach()[3:, bones])
@@ -781,7 +782,7 @@ def test_choose_leg_sides_changes_side_only_where_the_shading_pays_for_the_switc
     torch.testing.assert_close(after[:, rest], before[:, rest])
     torch.testing.assert_close(after[:3], before[:3])
     ctx.cfg.leg_side_switch_cost = 0.0
-    assert choose_leg_sides(ctx, model, None, 0, exchanged={"back": other}) == {"back": [0, 1, 0, 1, 1]}
+    assert choose_leg_sides(ctx, model, None, 0, exchanged={"back": other})["back"]["choice"] == [0, 1, 0, 1, 1]
 
 
 def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_choice(fitted, tmp_path, monkeypatch):
@@ -814,7 +815,8 @@ def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_c
     assert fine[1][2] is None and fine[2][2] is None  # each copy: a new Adam
     frames = len(json.loads((tmp_path / "sides" / "poses.json").read_text())["frames"])
     assert [sorted(entry) for entry in log["leg_sides"]] == [["back", "front"]]
-    assert all(len(choice) == frames and set(choice) <= {0, 1} for choice in log["leg_sides"][0].values())
+    assert all(len(entry["choice"]) == frames and set(entry["choice"]) <= {0, 1} and len(entry["own"]) == len(entry["exchanged"]) == frames
+               for entry in log["leg_sides"][0].values())
     assert log["seconds"]["leg_sides"] > 0
     assert sum(r[0] for r in runs) == run_length(cfg)
     for bad in ({"leg_side_steps": 3, "fine_race_steps": 0}, {"leg_side_steps": 3, "fine_race_steps": 120}, {"leg_side_steps": -1},

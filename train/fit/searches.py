@@ -91,12 +91,13 @@ def shading_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int
 
 
 @torch.no_grad()
-def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, exchanged: dict[str, ClipModel]) -> dict[str, list[int]]:
+def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, exchanged: dict[str, ClipModel]) -> dict[str, dict]:
     """Per leg pair, the side of each frame: `model`'s own (0) or that of `exchanged[pair]` (1), the
     model with the pair's legs exchanged and then fitted as long as `model` since (`leg_side_steps`).
     Chosen over the clip by the frames' shading distances (`shading_costs`) plus
     `leg_side_switch_cost` per change of side (`smooth_choice`); the chosen frames take the
-    exchanged model's angles of the pair's six bones. Returns the choice per pair."""
+    exchanged model's angles of the pair's six bones. Returns per pair the choice per frame
+    ("choice") and the shading distances it was made by ("own", "exchanged")."""
     own = shading_costs(ctx, model, targets, seed)  # [T]
     frames = own.shape[0]
     sides = torch.eye(2, dtype=own.dtype)[:, None].expand(2, frames, 2)  # a change of side: squared distance 2
@@ -108,7 +109,7 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
         frames_taken = choice.nonzero().flatten()
         for bone in bones:
             model.articulation[frames_taken, bone] = other.articulation[frames_taken, bone]
-        chosen[pair] = choice.tolist()
+        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": costs[1].tolist()}
     return chosen
 
 
