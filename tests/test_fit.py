@@ -78,23 +78,32 @@ def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fi
     assert runs.count((3, 48)) == (2 if finish else 1)  # fine stages (the only runs of 3 steps at 48 px)
 
 
+def _record_optimiser_runs(monkeypatch) -> list:
+    """Every `Optimiser.run` of the fits made after this: (steps, the targets' resolution, id of the
+    Adam it went on with or None for a new one, id of the model)."""
+    import torch
+
+    from ponymitsuba.train.fit import Optimiser
+
+    runs, run = [], Optimiser.run
+
+    def recording(self, model, params, steps, targets, *args, **kwargs):
+        runs.append((steps, targets.resolution, id(params) if isinstance(params, torch.optim.Optimizer) else None, id(model)))
+        return run(self, model, params, steps, targets, *args, **kwargs)
+
+    monkeypatch.setattr(Optimiser, "run", recording)
+    return runs
+
+
 def test_the_fine_race_finishes_only_the_finalist_with_the_lowest_loss_after_it(fitted, tmp_path, monkeypatch):
     """`fine_race_steps`: every finalist gets that many fine steps and is scored; only the lowest
     loss goes on with its own Adam (its moments kept) for the rest of the fine stage. With
     `fine_score_every` each finalist's scores along the way are logged."""
-    import torch
 
-    from ponymitsuba.train.fit import Optimiser, run_length
+    from ponymitsuba.train.fit import run_length
 
     root, mesh, _ = fitted
-    runs = []
-    run = Optimiser.run
-
-    def recording(self, model, params, steps, targets, *args, **kwargs):
-        runs.append((steps, targets.resolution, id(params) if isinstance(params, torch.optim.Optimizer) else None))
-        return run(self, model, params, steps, targets, *args, **kwargs)
-
-    monkeypatch.setattr(Optimiser, "run", recording)
+    runs = _record_optimiser_runs(monkeypatch)
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
                     coarse_steps=4, fine_steps=5, fine_race_steps=2, fine_score_every=1, coarse_candidates=2, bone_search=False, leg_swaps=False,
                     tail_root_search=False, propagate_reach=0)
@@ -790,19 +799,11 @@ def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_c
     exchanged, makes that many fine steps with its own Adam while the winner makes as many of its
     own fine stage; the choice per pair and frame is logged, the time under `leg_sides`, and the
     progress bar counts the copies' steps. Without steps after the race it is refused."""
-    import torch
 
-    from ponymitsuba.train.fit import Optimiser, run_length
+    from ponymitsuba.train.fit import run_length
 
     root, mesh, _ = fitted
-    runs = []
-    run = Optimiser.run
-
-    def recording(self, model, params, steps, targets, *args, **kwargs):
-        runs.append((steps, targets.resolution, id(params) if isinstance(params, torch.optim.Optimizer) else None, id(model)))
-        return run(self, model, params, steps, targets, *args, **kwargs)
-
-    monkeypatch.setattr(Optimiser, "run", recording)
+    runs = _record_optimiser_runs(monkeypatch)
     cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
                     coarse_steps=2, fine_steps=6, fine_race_steps=2, leg_side_steps=3, coarse_candidates=1, bone_search=False, leg_swaps=False,
                     tail_root_search=False, propagate_reach=0)
