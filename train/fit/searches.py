@@ -98,7 +98,7 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     `leg_side_switch_cost` per change of side (`smooth_choice`); the chosen frames take the
     exchanged model's angles of the pair's six bones. Returns per pair the choice per frame
     ("choice") and the shading distances it was made by ("own", "exchanged")."""
-    own = shading_costs(ctx, model, targets, seed)  # [T]
+    own = shading_costs(ctx, model, targets, seed)  # [T], before any pair is taken: each copy differs from it by its own pair alone
     frames = own.shape[0]
     sides = torch.eye(2, dtype=own.dtype)[:, None].expand(2, frames, 2)  # a change of side: squared distance 2
     chosen = {}
