@@ -228,7 +228,7 @@ class FitConfig:
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
         if int(self.leg_side_steps) < 0:
             raise InputError(f"fit: leg_side_steps must be >= 0, got {self.leg_side_steps}")
-        if int(self.leg_side_steps) > 0 and self.finish_finalists and (self.fine_race_steps <= 0 or self.fine_race_steps >= self.fine_steps):
+        if int(self.leg_side_steps) > 0 and self.races_whole_fine_stage:
             raise InputError(f"fit: leg_side_steps needs fine steps after the finalists' race: fine_race_steps between 1 and fine_steps - 1 "
                              f"(got {self.fine_race_steps} of {self.fine_steps}), or finish_finalists off")
         if not (self.leg_side_switch_cost >= 0 and math.isfinite(self.leg_side_switch_cost)):
@@ -256,6 +256,12 @@ class FitConfig:
             if not 0.0 <= self.pbr.roughness <= 1.0:
                 raise InputError(f"fit: pbr.roughness must be in [0, 1], got {self.pbr.roughness}")
         self.image_loss_settings()
+
+    @property
+    def races_whole_fine_stage(self) -> bool:
+        """Whether every finalist makes the whole fine stage before the choice (`finish_finalists` with
+        `fine_race_steps` 0 or at least `fine_steps`), so that no fine step is left after it."""
+        return self.finish_finalists and (self.fine_race_steps <= 0 or self.fine_race_steps >= self.fine_steps)
 
     @property
     def fits_roughness(self) -> bool:

@@ -30,6 +30,14 @@ def render_clip(ctx: FitContext, model: ClipModel, vertices: torch.Tensor, resol
     return render(vertices, faces, ctx.w2c.expand(vertices.shape[0], 4, 4), lights=model.lights(), albedo=model.albedo(), settings=settings)
 
 
+def colour_distance(image: torch.Tensor, targets: Targets, settings) -> torch.Tensor:
+    """[T] `losses.image_loss` (`settings`: a `losses.ImageLossSettings`) of renders [T, R, R, 4] against the
+    targets' colours, only where both the render and the target are solid (`losses.solid_overlap`)."""
+    predicted = image[..., 3]
+    overlap = losses.solid_overlap(predicted, targets.masks)
+    return losses.image_loss(image[..., :3].permute(0, 3, 1, 2), targets.images.permute(0, 3, 1, 2), predicted, targets.masks, settings, weight=overlap)
+
+
 def image_terms(image: torch.Tensor, targets: Targets, cfg: FitConfig, shade: bool) -> tuple[torch.Tensor, dict]:
     """Per-frame image loss [T] of renders [T, R, R, 4] (mask, two-sided DT, RGB), and its terms."""
     predicted = image[..., 3]  # [T, R, R]
@@ -39,9 +47,7 @@ def image_terms(image: torch.Tensor, targets: Targets, cfg: FitConfig, shade: bo
     }
     per_frame = cfg.mask_weight * terms["mask"] + cfg.dt_weight * terms["dt"]
     if shade:
-        overlap = losses.solid_overlap(predicted, targets.masks)  # colour only where both are solid
-        terms["rgb"] = losses.image_loss(image[..., :3].permute(0, 3, 1, 2), targets.images.permute(0, 3, 1, 2), predicted,
-                                         targets.masks, cfg.image_loss_settings(), weight=overlap)
+        terms["rgb"] = colour_distance(image, targets, cfg.image_loss_settings())
         per_frame = per_frame + cfg.rgb_weight * terms["rgb"]
     return per_frame, terms
 

@@ -115,8 +115,7 @@ def run_length(cfg: FitConfig) -> int:
     finalist_count += finalist_reruns(cfg)
     raced = race_steps(cfg) if cfg.finish_finalists else 0
     fine = finalist_count * raced + cfg.fine_steps - raced + cfg.polish_steps
-    if cfg.leg_side_steps > 0 and raced < cfg.fine_steps:  # a copy per leg pair (`_Run.leg_sides`)
-        fine += len(searches.LEG_PAIRS) * side_steps(cfg, raced)
+    fine += len(searches.LEG_PAIRS) * side_steps(cfg, raced)  # a copy per leg pair (`_Run.leg_sides`); 0 when off or no step is left
     return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + fine
 
 
@@ -223,10 +222,11 @@ class _Run:
                     tried.append((loss, len(tried), candidate))
         return [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
 
-    def rerun(self, first: dict) -> ClipModel:
-        """A finalist from the state `first` (the first finalist's, before its coarse stage)."""
-        model = self.new_model(first["root_rotation"], first["root_translation"])
-        model.load_state_dict(first)
+    def model_from(self, state: dict) -> ClipModel:
+        """A new model with the state `state` (a `ClipModel.state_dict()`): a finalist rerun from the first
+        finalist's start, a copy of the winner for the leg-side test."""
+        model = self.new_model(state["root_rotation"], state["root_translation"])
+        model.load_state_dict(state)
         return model
 
     def coarse(self, candidate: ClipModel, moves: dict) -> None:
@@ -254,8 +254,7 @@ class _Run:
         steps = side_steps(cfg, fine.steps)
         exchanged = {}
         for pair in searches.LEG_PAIRS:
-            other = self.new_model(model.root_rotation.detach(), model.root_translation.detach())
-            other.load_state_dict(model.state_dict())
+            other = self.model_from(model.state_dict())
             with torch.no_grad():
                 other.articulation.copy_(searches.mirrored_legs(model.articulation.detach(), (pair,)))
             self.steps.run(other, stage_params(other, True, ctx.shade, cfg, lr=cfg.fine_lr), steps, ctx.fine, True, ctx.shade)
@@ -281,12 +280,12 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     torch.manual_seed(cfg.seed)
     run = _Run(ctx, bar)
     finished = []
-    raced_whole = cfg.finish_finalists and race_steps(cfg) == cfg.fine_steps  # every finalist finishes before the choice
+    raced_whole = cfg.races_whole_fine_stage
     finalists = run.finalists(run.headings())
     reruns = finalist_reruns(cfg)
     first = {name: value.detach().clone() for name, value in finalists[0].state_dict().items()} if reruns else None
     for rank in range(len(finalists) + reruns):
-        candidate = finalists[rank] if rank < len(finalists) else run.rerun(first)
+        candidate = finalists[rank] if rank < len(finalists) else run.model_from(first)
         moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": []}
         run.coarse(candidate, moves)
         fine = FineStage(run, candidate)

@@ -81,13 +81,12 @@ _SIDE_SPP = 16  # the sides differ by a few edge pixels: a smooth image, not a q
 def shading_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int) -> torch.Tensor:
     """[T] per frame, how far the model's shaded render is from the frame's colours: `losses.image_loss`
     of kind `FitConfig.leg_side_kind` (linear colours) on the solid overlap of render and target."""
-    from ponymitsuba import losses
-    from ponymitsuba.train.fit.objective import render_clip
+    from ponymitsuba.losses import ImageLossSettings
+    from ponymitsuba.train.fit.objective import colour_distance, render_clip
 
     image = render_clip(ctx, model, model.vertices(ctx.rest), targets.resolution, True, seed, spp=_SIDE_SPP)  # [T, R, R, 4]
-    overlap = losses.solid_overlap(image[..., 3], targets.masks)
-    return losses.image_loss(image[..., :3].permute(0, 3, 1, 2), targets.images.permute(0, 3, 1, 2), image[..., 3], targets.masks,
-                             kind=ctx.cfg.leg_side_kind, space="linear", region="mask", normalise="region", weight=overlap)
+    settings = ImageLossSettings(kind=ctx.cfg.leg_side_kind, space="linear", region="mask", normalise="region")
+    return colour_distance(image, targets, settings)
 
 
 @torch.no_grad()
