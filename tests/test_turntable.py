@@ -124,7 +124,8 @@ def test_killed_run_resumes_without_duplicates_or_truncated_files(tmp_path):
     args = [sys.executable, "-m", "ponymitsuba", "render", "turntable", "--out", str(out), "--views", "12", "--resolution", "64", "--spp", "64", "--quiet"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while time.time() < deadline and len(list((out / "images").glob("*.png"))) < 3:
+    # Count finished images only: a run's temporaries (".000.XXXX.tmp.png") match "*.png" too.
+    while time.time() < deadline and len(list((out / "images").glob("[0-9]*.png"))) < 3:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
