@@ -795,10 +795,10 @@ def test_choose_leg_sides_changes_side_only_where_the_shading_pays_for_the_switc
 
 
 def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_choice(fitted, tmp_path, monkeypatch):
-    """`leg_side_steps`: after the race, a copy of the winner per leg pair (front, back), that pair
-    exchanged, makes that many fine steps with its own Adam while the winner makes as many of its
-    own fine stage; the choice per pair and frame is logged, the time under `leg_sides`, and the
-    progress bar counts the copies' steps. Without steps after the race it is refused."""
+    """`leg_side_steps`: on the finished fit, a copy of the winner per leg pair (front, back), that
+    pair exchanged, makes that many fine steps with its own Adam while the winner makes as many more
+    with its fine stage's Adam, and as many again after the choice; the choice per pair and frame is
+    logged, the time under `leg_sides`, and the progress bar counts every step. Bad settings are named."""
 
     from ponymitsuba.train.fit import run_length
 
@@ -809,18 +809,19 @@ def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_c
                     tail_root_search=False, propagate_reach=0)
     log = fit_clip(root / "clip", mesh, tmp_path / "sides", cfg, show_progress=False)["search"]
     fine = [r for r in runs if r[1] == 48]
-    assert [r[0] for r in fine] == [2, 3, 3, 3, 1]  # the race, the two copies, the winner's 3 and its rest
+    assert [r[0] for r in fine] == [2, 4, 3, 3, 3, 3]  # the race, the winner's rest, the two copies, the winner's 3 beside them and 3 after
     winner = fine[0][3]
-    assert fine[1][3] != winner and fine[2][3] != winner and fine[1][3] != fine[2][3]
-    assert fine[3][3] == winner and fine[3][2] == fine[0][2] == fine[4][2]  # the winner's own Adam throughout
-    assert fine[1][2] is None and fine[2][2] is None  # each copy: a new Adam
+    assert fine[2][3] != winner and fine[3][3] != winner and fine[2][3] != fine[3][3]
+    assert fine[1][3] == fine[4][3] == fine[5][3] == winner
+    assert fine[0][2] == fine[1][2] == fine[4][2] == fine[5][2]  # the winner's own Adam throughout
+    assert fine[2][2] is None and fine[3][2] is None  # each copy: a new Adam
     frames = len(json.loads((tmp_path / "sides" / "poses.json").read_text())["frames"])
     assert [sorted(entry) for entry in log["leg_sides"]] == [["back", "front"]]
     assert all(len(entry["choice"]) == frames and set(entry["choice"]) <= {0, 1} and len(entry["own"]) == len(entry["exchanged"]) == frames
                for entry in log["leg_sides"][0].values())
     assert log["seconds"]["leg_sides"] > 0
     assert sum(r[0] for r in runs) == run_length(cfg)
-    for bad in ({"leg_side_steps": 3, "fine_race_steps": 0}, {"leg_side_steps": 3, "fine_race_steps": 120}, {"leg_side_steps": -1},
-                {"leg_side_kind": "l3"}, {"leg_side_switch_cost": -0.1}):
-        with pytest.raises(InputError, match=next(iter(bad)) if "fine_race_steps" not in bad else "leg_side_steps"):
+    FitConfig(leg_side_steps=3, fine_race_steps=0).validate()  # also after a race of the whole fine stage
+    for bad in ({"leg_side_steps": -1}, {"leg_side_kind": "l3"}, {"leg_side_switch_cost": -0.1}):
+        with pytest.raises(InputError, match=next(iter(bad))):
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)

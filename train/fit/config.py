@@ -72,15 +72,14 @@ class FitConfig:
     are chosen, over the whole clip by dynamic programming (`smooth_choice`): a leg keeps its side
     unless the image pays for the jump. 0: each frame chooses its own exchange."""
     leg_side_steps: int = 0
-    """After the finalists' race, test the other side of each leg pair: the winner with its front
-    (then its back) legs exchanged in every frame (`mirrored_legs`) is fitted this many fine steps
-    while the winner makes as many of its own, and each frame then keeps the side whose render
-    matches the frame's shading better (`leg_side_kind`), chosen over the clip with
-    `leg_side_switch_cost` per change of side (`searches.choose_leg_sides`). The two sides cast
-    nearly the same silhouette; where the legs cross, the near leg's edges over the far one are in
-    the shading, and the exchanged start needs these steps to settle before it can be compared.
-    Needs fine steps after the race (`fine_race_steps` below `fine_steps`, or `finish_finalists`
-    off). 0: off."""
+    """At the end of the schedule, test the other side of each leg pair: the finished fit with its
+    front (then its back) legs exchanged in every frame (`mirrored_legs`) is fitted this many fine
+    steps while the fit makes as many more of its own, and each frame then keeps the side whose
+    render matches the frame's shading better (`leg_side_kind`), chosen over the clip with
+    `leg_side_switch_cost` per change of side (`searches.choose_leg_sides`); the fit then makes this
+    many steps again. The two sides cast nearly the same silhouette; where the legs cross, the near
+    leg's edges over the far one are in the shading, and the exchanged start needs these steps to
+    settle before it can be compared. Costs (pairs + 2) x this many fine steps. 0: off."""
     leg_side_kind: str = "ssim"
     """The image distance (`losses.image_loss` kind, linear colours, on the solid overlap of the
     render and the frame) by which `leg_side_steps` compares the sides."""
@@ -228,9 +227,6 @@ class FitConfig:
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
         if int(self.leg_side_steps) < 0:
             raise InputError(f"fit: leg_side_steps must be >= 0, got {self.leg_side_steps}")
-        if int(self.leg_side_steps) > 0 and self.races_whole_fine_stage:
-            raise InputError(f"fit: leg_side_steps needs fine steps after the finalists' race: fine_race_steps between 1 and fine_steps - 1 "
-                             f"(got {self.fine_race_steps} of {self.fine_steps}), or finish_finalists off")
         if not (self.leg_side_switch_cost >= 0 and math.isfinite(self.leg_side_switch_cost)):
             raise InputError(f"fit: leg_side_switch_cost must be >= 0, got {self.leg_side_switch_cost}")
         from ponymitsuba.losses import IMAGE_LOSS_KINDS

@@ -115,13 +115,8 @@ def run_length(cfg: FitConfig) -> int:
     finalist_count += finalist_reruns(cfg)
     raced = race_steps(cfg) if cfg.finish_finalists else 0
     fine = finalist_count * raced + cfg.fine_steps - raced + cfg.polish_steps
-    fine += len(searches.LEG_PAIRS) * side_steps(cfg, raced)  # a copy per leg pair (`_Run.leg_sides`); 0 when off or no step is left
+    fine += (len(searches.LEG_PAIRS) + 2) * int(cfg.leg_side_steps)  # `_Run.leg_sides`: a copy per pair, the winner's steps beside them and after
     return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + fine
-
-
-def side_steps(cfg: FitConfig, done: int) -> int:
-    """Fine steps of each leg-side test (`FitConfig.leg_side_steps`) after `done` of the winner's fine steps: at most what is left."""
-    return max(0, min(int(cfg.leg_side_steps), cfg.fine_steps - done))
 
 
 def race_steps(cfg: FitConfig) -> int:
@@ -247,11 +242,12 @@ class _Run:
                 moves["propagated"].append(self.search("propagate", searches.propagate_parts, candidate, ctx.fine, SeedStream.PROPAGATE))
 
     def leg_sides(self, model: ClipModel, fine: FineStage, moves: dict) -> None:
-        """The test of each leg pair's other side (`FitConfig.leg_side_steps`): a copy of `model` per
-        pair with the pair exchanged, fitted as many fine steps as `model` makes of its own fine
-        stage meanwhile, then each frame's side chosen by the shading (`searches.choose_leg_sides`)."""
+        """The test of each leg pair's other side (`FitConfig.leg_side_steps`) on the finished `model`:
+        a copy per pair with the pair exchanged, fitted as many fine steps as `model` makes meanwhile
+        (its fine stage's Adam), each frame's side chosen by the shading (`searches.choose_leg_sides`),
+        then as many steps again so the pair's new bones settle with the rest of the pose."""
         cfg, ctx = self.cfg, self.ctx
-        steps = side_steps(cfg, fine.steps)
+        steps = int(cfg.leg_side_steps)
         exchanged = {}
         for pair in searches.LEG_PAIRS:
             other = self.model_from(model.state_dict())
@@ -262,6 +258,7 @@ class _Run:
         self.clock.lap("leg_sides")
         fine.step(steps)
         moves["leg_sides"].append(self.search("leg_sides", partial(searches.choose_leg_sides, exchanged=exchanged), model, ctx.fine, SeedStream.LEG_SIDES))
+        fine.step(steps)  # also when nothing was taken: the same steps in every run (the progress bar's count)
 
     def polish(self, candidate: ClipModel, moves: dict) -> None:
         """The optional polish after the fine stage: a bone search at the fine size, then `polish_steps` steps."""
@@ -299,10 +296,10 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
                                      "loss": loss, "fine_steps": fine.steps})
     _, chosen, model, moves, fine = min(finished, key=lambda item: item[:2])
     if not raced_whole:  # the winner of the race (or, with finish_finalists off, of the coarse stage) goes on
-        if cfg.leg_side_steps > 0:
-            run.leg_sides(model, fine, moves)
         fine.step(cfg.fine_steps - fine.steps)
         run.polish(model, moves)
+    if cfg.leg_side_steps > 0:  # on the finished fit: each side settled from there compares by the shading
+        run.leg_sides(model, fine, moves)
     run.log.update(moves)  # the searches' choices of the finalist that was written
     run.log["finalist"] = chosen
     run.log["fine_scores"] = [entry[4].scores for entry in finished]  # per finalist (`fine_score_every`)
