@@ -57,25 +57,22 @@ def test_poses_project_the_written_meshes_onto_the_full_frame_masks(fitted):
 def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fitted, tmp_path, monkeypatch, finish):
     """Both finalists get the coarse stage; the fine stage runs on the lower-loss one, or with
     `finish_finalists` on both before the choice."""
-    from ponymitsuba.train.fit import Optimiser
-
     root, mesh, _ = fitted
-    runs = []
-    run = Optimiser.run
-
-    def recording(self, model, params, steps, targets, *args, **kwargs):
-        runs.append((steps, targets.resolution))
-        return run(self, model, params, steps, targets, *args, **kwargs)
-
-    monkeypatch.setattr(Optimiser, "run", recording)
-    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
-                    coarse_steps=4, fine_steps=3, coarse_candidates=2, bone_search=False, leg_swaps=False, tail_root_search=False,
-                    propagate_reach=0, finish_finalists=finish)
+    runs = _record_optimiser_runs(monkeypatch)
+    cfg = _tiny_schedule(fine_steps=3, finish_finalists=finish)
     log = fit_clip(root / "clip", mesh, tmp_path / "two", cfg, show_progress=False)["search"]
     assert [f["candidate_rank"] for f in log["finalists"]] == [0, 1]  # the best two candidates, in order
     losses = [f["loss"] for f in log["finalists"]]
     assert log["finalist"] == int(np.argmin(losses))
-    assert runs.count((3, 48)) == (2 if finish else 1)  # fine stages (the only runs of 3 steps at 48 px)
+    assert [r[:2] for r in runs].count((3, 48)) == (2 if finish else 1)  # fine stages (the only runs of 3 steps at 48 px)
+
+
+def _tiny_schedule(**settings) -> FitConfig:
+    """A schedule of a few steps a stage (two headings, their twins, two finalists) with the
+    discrete searches off, for the tests of the schedule's wiring; `settings` override it."""
+    base = dict(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
+                coarse_steps=4, coarse_candidates=2, bone_search=False, leg_swaps=False, tail_root_search=False, propagate_reach=0)
+    return FitConfig(**{**base, **settings})
 
 
 def _record_optimiser_runs(monkeypatch) -> list:
@@ -104,9 +101,7 @@ def test_the_fine_race_finishes_only_the_finalist_with_the_lowest_loss_after_it(
 
     root, mesh, _ = fitted
     runs = _record_optimiser_runs(monkeypatch)
-    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
-                    coarse_steps=4, fine_steps=5, fine_race_steps=2, fine_score_every=1, coarse_candidates=2, bone_search=False, leg_swaps=False,
-                    tail_root_search=False, propagate_reach=0)
+    cfg = _tiny_schedule(fine_steps=5, fine_race_steps=2, fine_score_every=1)
     log = fit_clip(root / "clip", mesh, tmp_path / "race", cfg, show_progress=False)["search"]
     fine = [r for r in runs if r[1] == 48]
     assert [r[0] for r in fine] == [1, 1, 1, 1, 1, 1, 1]  # scored after each step: 2 finalists x 2, then the winner's 3
@@ -141,9 +136,7 @@ def test_a_finalist_rerun_starts_where_the_first_finalist_started_and_takes_its_
         return loss
 
     monkeypatch.setattr(Optimiser, "run", recording)
-    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=2, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
-                    coarse_steps=4, fine_steps=3, fine_race_steps=1, coarse_candidates=2, finalist_reruns=1, bone_search=False, leg_swaps=False,
-                    tail_root_search=False, propagate_reach=0)
+    cfg = _tiny_schedule(fine_steps=3, fine_race_steps=1, finalist_reruns=1)
     log = fit_clip(root / "clip", mesh, tmp_path / "rerun", cfg, show_progress=False)["search"]
     assert [(f["candidate_rank"], f["rerun"]) for f in log["finalists"]] == [(0, False), (1, False), (0, True)]
     assert [f["fine_steps"] for f in log["finalists"]] == [1, 1, 1]  # the race
@@ -766,7 +759,8 @@ def test_the_shading_tells_a_leg_pair_from_its_exchange_and_choose_leg_sides_tak
 def test_choose_leg_sides_changes_side_only_where_the_shading_pays_for_the_switch(monkeypatch):
     """With `leg_side_switch_cost` a frame whose shading prefers the other side by less than the
     cost of two changes keeps its neighbours' side; with cost 0 every frame chooses alone. Only the
-    chosen frames' bones of that pair are taken."""
+    chosen frames' bones of that pair are taken, and only when their gain beats the render's noise
+    (`leg_side_significance`)."""
     import torch
 
     from ponymitsuba.rig.skeleton import leg_bones
@@ -792,6 +786,13 @@ def test_choose_leg_sides_changes_side_only_where_the_shading_pays_for_the_switc
     torch.testing.assert_close(after[:3], before[:3])
     ctx.cfg.leg_side_switch_cost = 0.0
     assert choose_leg_sides(ctx, model, None, 0, exchanged={"back": other})["back"]["choice"] == [0, 1, 0, 1, 1]
+    # The render's noise: the fit at another seed 0.1 off in every frame. Three frames' gain of 0.65
+    # beats 3 x 0.1 x sqrt(3) = 0.52, not 5 x 0.1 x sqrt(3) = 0.87.
+    monkeypatch.setattr(searches, "shading_costs", lambda ctx, m, targets, seed: (own if seed == 0 else own + 0.1) if m is model else exchanged_cost)
+    for significance, choice in ((3.0, [0, 1, 0, 1, 1]), (5.0, [0, 0, 0, 0, 0])):
+        ctx.cfg.leg_side_significance = significance
+        entry = choose_leg_sides(ctx, model, None, 0, exchanged={"back": other})["back"]
+        assert entry["choice"] == choice and entry["gain"] == pytest.approx(0.65) and entry["needed"] == pytest.approx(significance * 0.1 * 3 ** 0.5)
 
 
 def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_choice(fitted, tmp_path, monkeypatch):
@@ -804,9 +805,7 @@ def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_c
 
     root, mesh, _ = fitted
     runs = _record_optimiser_runs(monkeypatch)
-    cfg = FitConfig(resolution=48, coarse_resolution=32, hypotheses=1, hypothesis_steps=2, candidates=1, candidate_steps=2, pose_library=False,
-                    coarse_steps=2, fine_steps=6, fine_race_steps=2, leg_side_steps=3, coarse_candidates=1, bone_search=False, leg_swaps=False,
-                    tail_root_search=False, propagate_reach=0)
+    cfg = _tiny_schedule(hypotheses=1, coarse_steps=2, coarse_candidates=1, fine_steps=6, fine_race_steps=2, leg_side_steps=3)
     log = fit_clip(root / "clip", mesh, tmp_path / "sides", cfg, show_progress=False)["search"]
     fine = [r for r in runs if r[1] == 48]
     assert [r[0] for r in fine] == [2, 4, 3, 3, 3, 3]  # the race, the winner's rest, the two copies, the winner's 3 beside them and 3 after
@@ -822,6 +821,6 @@ def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_c
     assert log["seconds"]["leg_sides"] > 0
     assert sum(r[0] for r in runs) == run_length(cfg)
     FitConfig(leg_side_steps=3, fine_race_steps=0).validate()  # also after a race of the whole fine stage
-    for bad in ({"leg_side_steps": -1}, {"leg_side_kind": "l3"}, {"leg_side_switch_cost": -0.1}):
+    for bad in ({"leg_side_steps": -1}, {"leg_side_kind": "l3"}, {"leg_side_switch_cost": -0.1}, {"leg_side_significance": -1.0}):
         with pytest.raises(InputError, match=next(iter(bad))):
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)

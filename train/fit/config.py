@@ -87,6 +87,11 @@ class FitConfig:
     """What a change of side between two frames costs when `leg_side_steps` chooses the sides over
     the clip, in `leg_side_kind`'s units: a side that one frame's shading prefers by less stays
     with its neighbours'. 0: each frame chooses alone."""
+    leg_side_significance: float = 3.0
+    """How far above the render's noise the shading gain of the frames `leg_side_steps` would exchange
+    must be: the sum of their gains must exceed this many times the spread of the same distance
+    between two renders of the fit itself (other seeds), over as many frames; else the pair keeps its
+    side. The sides of a clip whose legs barely cross differ by about that noise. 0: any gain."""
     propagate_reach: int = 3
     """Halfway through and at the end of the coarse stage, try in every frame each part's angles
     (the tail, each leg: all its bones and axes) from the frames up to this many away, and keep
@@ -225,6 +230,8 @@ class FitConfig:
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
         if not (self.tip_weight >= 0 and math.isfinite(self.tip_weight)):
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
+        if self.leg_side_significance < 0:
+            raise InputError(f"fit: leg_side_significance must be >= 0, got {self.leg_side_significance}")
         if int(self.leg_side_steps) < 0:
             raise InputError(f"fit: leg_side_steps must be >= 0, got {self.leg_side_steps}")
         if not (self.leg_side_switch_cost >= 0 and math.isfinite(self.leg_side_switch_cost)):

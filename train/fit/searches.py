@@ -95,20 +95,31 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     model with the pair's legs exchanged and then fitted as long as `model` since (`leg_side_steps`).
     Chosen over the clip by the frames' shading distances (`shading_costs`) plus
     `leg_side_switch_cost` per change of side (`smooth_choice`); the chosen frames take the
-    exchanged model's angles of the pair's six bones. Returns per pair the choice per frame
-    ("choice") and the shading distances it was made by ("own", "exchanged")."""
+    exchanged model's angles of the pair's six bones, unless their shading gain is within the
+    render's noise: it must exceed `leg_side_significance` times the spread of the distance between
+    two renders of the same pose (another seed), over as many frames. Returns per pair the choice
+    per frame ("choice", all 0 when refused), the shading distances it was made by ("own",
+    "exchanged"), the chosen frames' gain and what it had to exceed ("gain", "needed")."""
+    from ponymitsuba.seeds import derive_seed
+
     own = shading_costs(ctx, model, targets, seed)  # [T], before any pair is taken: each copy differs from it by its own pair alone
+    spread = (shading_costs(ctx, model, targets, derive_seed(seed, "leg_side_noise")) - own).square().mean()  # [] per frame
     frames = own.shape[0]
     sides = torch.eye(2, dtype=own.dtype)[:, None].expand(2, frames, 2)  # a change of side: squared distance 2
     chosen = {}
     for pair, other in exchanged.items():
         costs = torch.stack([own, shading_costs(ctx, other, targets, seed)])  # [2, T]
         choice = smooth_choice(costs, sides, ctx.cfg.leg_side_switch_cost / 2.0)  # [T]
+        taken = choice.bool()
+        gain = float((costs[0] - costs[1])[taken].sum())
+        needed = ctx.cfg.leg_side_significance * math.sqrt(int(taken.sum()) * float(spread))
+        if gain <= needed:  # (nothing taken: gain 0, needed 0)
+            choice = torch.zeros_like(choice)
         bones = [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
         frames_taken = choice.nonzero().flatten()
         for bone in bones:
             model.articulation[frames_taken, bone] = other.articulation[frames_taken, bone]
-        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": costs[1].tolist()}
+        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": costs[1].tolist(), "gain": gain, "needed": needed}
     return chosen
 
 
