@@ -230,7 +230,7 @@ class FitConfig:
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
         if not (self.tip_weight >= 0 and math.isfinite(self.tip_weight)):
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
-        if self.leg_side_significance < 0:
+        if not (self.leg_side_significance >= 0 and math.isfinite(self.leg_side_significance)):
             raise InputError(f"fit: leg_side_significance must be >= 0, got {self.leg_side_significance}")
         if int(self.leg_side_steps) < 0:
             raise InputError(f"fit: leg_side_steps must be >= 0, got {self.leg_side_steps}")
