@@ -17,6 +17,8 @@ import glob
 import os
 import re
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from types import ModuleType
 
 from ponymitsuba.errors import BackendError
@@ -165,3 +167,30 @@ def cuda_available() -> bool:
     finally:
         if previous:
             mi.set_variant(previous)
+
+
+@contextmanager
+def kernel_threads(count: int | None) -> Iterator[None]:
+    """Run drjit's LLVM kernels on `count` threads inside the block (None: leave the pool as it is).
+
+    Why one thread: a render's atomic adds (in the backward pass the gradients of many pixels into
+    one vertex; some in the shaded forward too: one thread for the backward alone did not make a
+    shaded fit repeat) come from several threads in a varying order, so the float sums (and every
+    step after them) differ between runs of the same seed in the 4th-7th digit. On one thread the
+    order is fixed and a run is bit-identical to the next. The CUDA variant's atomics are not
+    ordered by this.
+    """
+    if count is None:
+        yield
+        return
+    if int(count) < 1:
+        raise BackendError(f"kernel_threads: count must be >= 1, got {count}")
+    mitsuba()  # loads drjit with libLLVM found
+    import drjit as dr
+
+    previous = dr.thread_count()
+    dr.set_thread_count(int(count))
+    try:
+        yield
+    finally:
+        dr.set_thread_count(previous)

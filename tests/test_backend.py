@@ -76,3 +76,19 @@ def test_import_sets_llvm_path_and_renders_in_fresh_process():
     assert variant == "llvm_ad_rgb"
     assert backend.llvm_major_version(path) >= 16
     assert float(total) == 6.5
+
+
+def test_kernel_threads_sets_the_pool_inside_the_block_and_restores_it_after_an_error():
+    import drjit as dr
+
+    from ponymitsuba.backend import kernel_threads
+
+    before = dr.thread_count()
+    with pytest.raises(ZeroDivisionError), kernel_threads(1):
+        assert dr.thread_count() == 1
+        1 / 0
+    assert dr.thread_count() == before
+    with kernel_threads(None):
+        assert dr.thread_count() == before
+    with pytest.raises(BackendError, match="count must be >= 1"), kernel_threads(0):
+        pass

@@ -116,6 +116,22 @@ def test_the_fine_race_finishes_only_the_finalist_with_the_lowest_loss_after_it(
     assert sum(r[0] for r in runs) == run_length(cfg)
 
 
+def test_a_deterministic_fit_is_bit_identical_to_the_next_run_of_its_seed(fitted, tmp_path):
+    """`deterministic`: two fits of one seed write the same poses and losses to the last bit (with
+    drjit's threads a step's atomic sums part them from the second step on, in the 7th digit),
+    and the kernels' thread count is restored after the fit."""
+    import drjit as dr
+
+    root, mesh, _ = fitted
+    threads = dr.thread_count()
+    cfg = _tiny_schedule(deterministic=True)  # without it these two fits part (poses.json differs)
+    runs = [fit_clip(root / "clip", mesh, tmp_path / name, cfg, show_progress=False) for name in ("a", "b")]
+    assert dr.thread_count() == threads
+    assert (tmp_path / "a" / "poses.json").read_bytes() == (tmp_path / "b" / "poses.json").read_bytes()
+    losses = [[h["loss"] for h in run["search"]["headings"]] + [f["loss"] for f in run["search"]["finalists"]] for run in runs]
+    assert losses[0] == losses[1] and runs[0]["mask_iou"] == runs[1]["mask_iou"]
+
+
 def test_a_finalist_rerun_starts_where_the_first_finalist_started_and_takes_its_own_path(fitted, tmp_path, monkeypatch):
     """`finalist_reruns=1`: a third finalist begins its coarse stage from the first finalist's state
     as it was before that finalist's own coarse stage, its Adam steps take other samples (the

@@ -214,6 +214,14 @@ class FitConfig:
     restarts: int = 1
     """Independent runs of the whole schedule (run r with seed `seed + r`); the one with the lowest
     image loss, every run scored by the same render at the fine size, is written."""
+    deterministic: bool = False
+    """Run the Adam steps' renders on one thread (`backend.kernel_threads`) so that a fit on a fixed
+    seed is bit-identical to the next run of it. With drjit's threads a step's atomic sums come in a
+    varying order: two runs of one seed part in the 7th digit of the second step's gradients, in
+    the 4th of the first heading's loss, and then take other paths through the searches. The
+    searches' batched scoring renders sum in a fixed order and keep both cores; a step costs about
+    1.3x (coarse) to 1.6x (fine), the whole fit 1.3-1.4x on 2 cores. LLVM variant only (CUDA's
+    atomics are not ordered by it)."""
     video_fps: float = 10.0
     """Frame rate of overlays.mp4."""
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ponymitsuba.backend import kernel_threads
 from ponymitsuba.errors import InputError
 from ponymitsuba.seeds import numbered_seed
 from ponymitsuba.train.fit import searches
@@ -72,14 +73,15 @@ class Optimiser:
         with its moments); returns the mean loss of the last five."""
         optimiser = params if isinstance(params, torch.optim.Optimizer) else torch.optim.Adam(params, lr=self.ctx.cfg.lr)
         losses = []
-        for _ in range(steps):
-            optimiser.zero_grad()
-            self.calls += 1
-            loss, _ = clip_loss(self.ctx, model, targets, articulate, shade, run_seed(self.ctx.cfg, self.calls))
-            loss.backward()
-            optimiser.step()
-            losses.append(float(loss.detach()))
-            self.bar.update(1)
+        with kernel_threads(1 if self.ctx.cfg.deterministic else None):  # the steps' atomic sums in one order; the pool set once a run
+            for _ in range(steps):
+                optimiser.zero_grad()
+                self.calls += 1
+                loss, _ = clip_loss(self.ctx, model, targets, articulate, shade, run_seed(self.ctx.cfg, self.calls))
+                loss.backward()
+                optimiser.step()
+                losses.append(float(loss.detach()))
+                self.bar.update(1)
         # The last few steps' mean: one step's loss is noisy (sampled silhouettes).
         return float(np.mean(losses[-5:])) if losses else math.inf
 
