@@ -121,3 +121,39 @@ def test_a_fit_config_field_added_since_at_its_default_still_matches():
     removed["fit_config"]["a_removed_move"] = True
     assert not bench_fit._same_fit(removed, wanted)
     assert not bench_fit._same_fit(None, wanted)
+
+
+def test_seeds_fit_each_clip_with_the_seeds_after_the_configs_and_summarise_their_spread(tmp_path, monkeypatch):
+    """--seeds 2: each clip is fitted with the fit config's seed and the next one, the first in
+    fits/<clip>/ as before (an earlier one-seed fit is reused), the second in fits/<clip>@seed<S>/;
+    the rows carry their seed and the summary the mean over clips of the largest minus the smallest
+    seed's figure."""
+    import ponymitsuba.train.fit as fit_package
+
+    seeds = []
+    real_fit_clip = fit_package.fit_clip
+
+    def recording_fit_clip(data, mesh, out, cfg, **kwargs):
+        seeds.append((out.name, cfg.seed))
+        return real_fit_clip(data, mesh, out, cfg, **kwargs)
+
+    monkeypatch.setattr(fit_package, "fit_clip", recording_fit_clip)
+    cfg = bench_fit.FitBenchConfig(clips=("walk",), frames=2, resolution=64, spp=2, fit_set=TINY_FIT + ("seed=5",), cache=str(tmp_path / "cache"))
+    bench_fit.run(cfg, tmp_path / "out")
+    report = bench_fit.run(bench_fit.FitBenchConfig(**{**cfg.__dict__, "seeds": 2}), tmp_path / "out")
+    assert seeds == [("walk", 5), ("walk@seed6", 6)]  # the one-seed fit reused as the first seed
+    assert [(row["fit_seed"], row["reused"]) for row in report["rows"]] == [(5, True), (6, False)]
+    ious = [row["mask_iou"] for row in report["rows"]]
+    assert report["summary"]["mask_iou"]["spread"] == pytest.approx(abs(ious[0] - ious[1]))
+    assert report["summary"]["mask_iou"]["mean"] == pytest.approx(sum(ious) / 2)
+    table = (tmp_path / "out" / "fit_bench.md").read_text()
+    assert "| walk (seed 6) |" in table and "**spread**" in table
+    with pytest.raises(InputError, match="seeds must be >= 1"):
+        bench_fit.run(bench_fit.FitBenchConfig(**{**cfg.__dict__, "seeds": 0}), tmp_path / "out")
+
+
+def test_summarise_hand_computed():
+    rows = [{"clip": "a", "mask_iou": 0.8}, {"clip": "a", "mask_iou": 0.6}, {"clip": "b", "mask_iou": 0.9}]
+    summary = bench_fit.summarise(rows)["mask_iou"]
+    assert summary == pytest.approx({"min": 0.6, "mean": 2.3 / 3, "spread": 0.2})  # b has one seed: no spread of its own
+    assert "spread" not in bench_fit.summarise(rows[1:])["mask_iou"]

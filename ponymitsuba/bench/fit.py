@@ -17,11 +17,14 @@ by `fit_score` from poses.json and meshes/ alone: mask IoU, PCK@0.1 over the 20 
 (`metrics.leg_swap_rate`: the share of frames whose PCK rises when the left and right legs'
 landmarks are exchanged), the visible PCK of the legs' 12 landmarks and of the tail's (`part_pck`)
 and the seconds of each phase (metrics.json's `search.seconds`). Per clip and summarised (min,
-mean). Written under --out: fit_bench.json, fit_bench.md (both after each clip), and each clip's
-fit in fits/<clip>/ (reused by a later run with the same settings).
+mean; with --seeds N each clip is fitted with N seeds and the summary gains the spread between a
+clip's seeds). Written under --out: fit_bench.json, fit_bench.md (both after each fit), and each
+clip's fit in fits/<clip>/ (fits/<clip>@seed<S>/ for the seeds after the first; reused by a later
+run with the same settings).
 
     ponymitsuba bench fit --out out/bench-fit                   # every clip (7-20 min each; re-run to resume)
     ponymitsuba bench fit --clips horse_s12_near70,walk --out out/bench-fit-quick
+    ponymitsuba bench fit --clips walk --seeds 3 --set deterministic=true --out out/bench-fit-seeds
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +88,11 @@ class FitBenchConfig:
     """`FitConfig` overrides KEY=VALUE for every fit, as `fit --set` (the rest: its defaults)."""
     cache: str | None = None
     """Folder of the rendered clips (None: <out>/clips)."""
+    seeds: int = 1
+    """Fits of each clip, with the fit config's seed and the N - 1 after it: one fit is one draw of the
+    searches' path (near70's visible PCK 0.72-0.91 over five runs of one schedule), so a change
+    should be judged on the mean and the spread of several. With `--set deterministic=true` each
+    seed's row is also the same in every run."""
     overwrite: bool = False
     """Fit every clip again; by default a clip whose fit under <out>/fits/ finished with the same clip, sizes and
     `FitConfig` is reused, so an interrupted benchmark resumes at the clip it was fitting."""
@@ -170,12 +178,20 @@ SUMMARISED = ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate", "pck_legs",
 
 
 def summarise(rows: list[dict]) -> dict:
-    """Min and mean over the clips of each figure of `SUMMARISED` (those the clips have)."""
+    """Min and mean over the rows (every clip's every seed) of each figure of `SUMMARISED` (those the
+    rows have), and where a clip has several seeds the spread: the mean over those clips of the
+    largest minus the smallest of its seeds' values."""
     summary = {}
+    by_clip: dict[str, list[dict]] = {}
+    for row in rows:
+        by_clip.setdefault(row["clip"], []).append(row)
     for key in SUMMARISED:
         values = [row[key] for row in rows if key in row]
         if values:
             summary[key] = {"min": float(np.min(values)), "mean": float(np.mean(values))}
+            ranges = [np.ptp([r[key] for r in runs if key in r]) for runs in by_clip.values() if sum(key in r for r in runs) > 1]
+            if ranges:
+                summary[key]["spread"] = float(np.mean(ranges))
     return summary
 
 
@@ -198,21 +214,31 @@ def run(cfg: FitBenchConfig, out: str | Path, progress=None, show_progress: bool
     def report() -> dict:
         return {"config": asdict(cfg), "fit_config": asdict(fit_cfg), "rows": rows, "summary": summarise(rows), "seconds": time.perf_counter() - started}
 
+    if int(cfg.seeds) < 1:
+        raise InputError(f"bench fit: seeds must be >= 1, got {cfg.seeds}")
     for clip in clips:
         clip_dir, mesh = render_bench_clip(clip, cfg, cache)
-        fit_dir = out / "fits" / clip.name
-        marker = json.loads(json.dumps({"clip": asdict(clip), "frames": cfg.frames, "resolution": cfg.resolution, "spp": cfg.spp,
-                                        "fit_config": asdict(fit_cfg)}))  # as it reads back (tuples as lists)
-        reused = not cfg.overwrite and _same_fit(_finished_fit(fit_dir), marker)
-        if not reused:
-            (fit_dir / BENCH_MARKER).unlink(missing_ok=True)
-            fit_clip(clip_dir, mesh, fit_dir, fit_cfg, show_progress=show_progress)
-            write_text_atomic(fit_dir / BENCH_MARKER, json.dumps(marker, indent=1))
-        rows.append({"clip": clip.name, **asdict(clip), **clip_scores(fit_dir, clip_dir), "reused": reused})
-        write_outputs(report(), out)  # the table so far: a killed run keeps every finished clip's row
-        if progress is not None:
-            progress(rows[-1])
+        for k in range(int(cfg.seeds)):
+            seed_cfg = replace(fit_cfg, seed=fit_cfg.seed + k)
+            fit_dir = out / "fits" / fit_folder(clip.name, seed_cfg.seed, k)
+            marker = json.loads(json.dumps({"clip": asdict(clip), "frames": cfg.frames, "resolution": cfg.resolution, "spp": cfg.spp,
+                                            "fit_config": asdict(seed_cfg)}))  # as it reads back (tuples as lists)
+            reused = not cfg.overwrite and _same_fit(_finished_fit(fit_dir), marker)
+            if not reused:
+                (fit_dir / BENCH_MARKER).unlink(missing_ok=True)
+                fit_clip(clip_dir, mesh, fit_dir, seed_cfg, show_progress=show_progress)
+                write_text_atomic(fit_dir / BENCH_MARKER, json.dumps(marker, indent=1))
+            rows.append({"clip": clip.name, **asdict(clip), "fit_seed": seed_cfg.seed, **clip_scores(fit_dir, clip_dir), "reused": reused})
+            write_outputs(report(), out)  # the table so far: a killed run keeps every finished fit's row
+            if progress is not None:
+                progress(rows[-1])
     return report()
+
+
+def fit_folder(clip: str, seed: int, k: int) -> str:
+    """The folder under <out>/fits/ of a clip's fit with `seed`, the clip's `k`-th seed: the clip's
+    name for the first (as before seeds existed, so those fits are reused), `<clip>@seed<seed>` after."""
+    return clip if k == 0 else f"{clip}@seed{seed}"
 
 
 BENCH_MARKER = "bench_fit.json"
@@ -257,10 +283,12 @@ def markdown_table(report: dict) -> str:
     """The per-clip rows and the summary as a Markdown table (phase seconds in the last column)."""
     lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    seeded = len({row["clip"] for row in report["rows"]}) < len(report["rows"])
     for row in report["rows"]:
         phases = ", ".join(f"{k} {v:.0f}" for k, v in row["phase_seconds"].items())
-        lines.append(f"| {row['clip']} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} |")
-    for stat in ("min", "mean"):
+        name = f"{row['clip']} (seed {row['fit_seed']})" if seeded else row["clip"]
+        lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} |")
+    for stat in ("min", "mean") + (("spread",) if seeded else ()):
         cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in SUMMARISED]
         lines.append(f"| **{stat}** | " + " | ".join(cells) + " | |")
     return "\n".join(lines)
@@ -291,6 +319,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resolution", type=int, default=defaults.resolution, help=f"rendered frame size (default {defaults.resolution})")
     parser.add_argument("--spp", type=int, default=defaults.spp, help=f"samples per pixel of the clips (default {defaults.spp})")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a FitConfig field for every fit (repeatable; VALUE is JSON, else a string)")
+    parser.add_argument("--seeds", type=int, default=defaults.seeds, help="fits of each clip, with the fit's seed and the ones after it; "
+                        "the table gains each clip's spread (default 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true", help="fit every clip again (default: reuse the finished fits under OUT/fits/ "
                         "made from the same clip, sizes and fit config, so an interrupted run resumes)")
@@ -298,11 +328,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     cfg = FitBenchConfig(clips=tuple(filter(None, args.clips.split(","))), frames=args.frames, resolution=args.resolution, spp=args.spp,
-                         fit_set=tuple(args.set), cache=args.cache, overwrite=args.overwrite)
+                         fit_set=tuple(args.set), cache=args.cache, seeds=args.seeds, overwrite=args.overwrite)
 
     def progress(row):
         if not args.json:
-            print(f"  {row['clip']}: mask IoU {row['mask_iou']:.3f}, PCK visible {_cell(row.get('pck_visible'))}, "
+            print(f"  {row['clip']} (seed {row['fit_seed']}): mask IoU {row['mask_iou']:.3f}, PCK visible {_cell(row.get('pck_visible'))}, "
                   f"leg swaps {_cell(row.get('leg_swap_rate'))}, PCK legs {_cell(row.get('pck_legs'))}, tail {_cell(row.get('pck_tail'))} ({row['seconds']:.0f} s{', reused' if row['reused'] else ''})", file=sys.stderr)
 
     report = run(cfg, args.out, progress, show_progress=not (args.quiet or args.json))  # its outputs are written by now
