@@ -27,7 +27,7 @@ from ponymitsuba.rig.skeleton import (
     top_bone,
 )
 from ponymitsuba.rig.tail import HANGING_TAIL_DROP, is_hanging_tail
-from ponymitsuba.train.fit.context import FitContext, Targets
+from ponymitsuba.train.fit.context import TIP_LANDMARKS, FitContext, Targets
 from ponymitsuba.train.fit.model import ClipModel
 from ponymitsuba.train.fit.objective import frame_costs
 
@@ -102,6 +102,7 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     "exchanged"), the chosen frames' gain and what it had to exceed ("gain", "needed")."""
     from ponymitsuba.seeds import derive_seed
 
+    tolerance = ctx.cfg.leg_side_ground_tolerance
     own = shading_costs(ctx, model, targets, seed)  # [T], before any pair is taken: each copy differs from it by its own pair alone
     spread = (shading_costs(ctx, model, targets, derive_seed(seed, "leg_side_noise")) - own).square().mean()  # [] per frame
     frames = own.shape[0]
@@ -109,18 +110,52 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     chosen = {}
     for pair, other in exchanged.items():
         costs = torch.stack([own, shading_costs(ctx, other, targets, seed)])  # [2, T]
+        bones = [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
+        vetoed = torch.zeros(frames, dtype=torch.bool)
+        if tolerance is not None:
+            taken_all = model.articulation.detach().clone()
+            taken_all[:, bones] = other.articulation[:, bones]
+            grounded = grounded_hooves(ctx, model, [model.articulation.detach(), taken_all], float(tolerance))  # [2, T]
+            vetoed = grounded[1] < grounded[0]
+            costs[1, vetoed] = math.inf  # a frame whose exchange lifts a standing hoof off the ground keeps its side
         choice = smooth_choice(costs, sides, ctx.cfg.leg_side_switch_cost / 2.0)  # [T]
         taken = choice.bool()
         gain = float((costs[0] - costs[1])[taken].sum())
         needed = ctx.cfg.leg_side_significance * math.sqrt(int(taken.sum()) * float(spread))
         if gain <= needed:  # (nothing taken: gain 0, needed 0)
             choice = torch.zeros_like(choice)
-        bones = [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
         frames_taken = choice.nonzero().flatten()
         for bone in bones:
             model.articulation[frames_taken, bone] = other.articulation[frames_taken, bone]
-        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": costs[1].tolist(), "gain": gain, "needed": needed}
+        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": costs[1].tolist(), "gain": gain, "needed": needed,
+                        "vetoed": vetoed.nonzero().flatten().tolist()}
     return chosen
+
+
+def hoof_heights(ctx: FitContext, model: ClipModel, articulation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The hooves (`TIP_LANDMARKS`' first four) of `model` posed with `articulation` [T, 20, 3] (raw):
+    their heights [T, 4] along the mean over the frames of the root's up (rest +y; the camera is
+    static, so one ground plane serves the clip) and the leg length [] they are measured in (hoof to
+    the leg's upper landmark, the mean over the legs and frames)."""
+    from ponymitsuba.mesh.landmarks import NAMES
+    from ponymitsuba.rig.rotations import axis_angle_to_matrix
+
+    vertices = model.vertices(ctx.rest, rotations=model.to_angles(articulation)).detach()  # [T, V, 3]
+    hooves = vertices[:, ctx.end_vertices[:4]]  # [T, 4, 3]
+    uppers = vertices[:, [ctx.landmarks[NAMES.index(name.replace("_hoof", "_upper"))] for name in TIP_LANDMARKS[:4]]]  # [T, 4, 3]
+    up = axis_angle_to_matrix(model.root_rotation.detach())[:, :, 1].mean(0)  # [3]
+    return hooves @ (up / up.norm()), (hooves - uppers).norm(dim=-1).mean()
+
+
+def grounded_hooves(ctx: FitContext, model: ClipModel, articulations: list[torch.Tensor], tolerance: float) -> torch.Tensor:
+    """[A, T] per articulation [T, 20, 3] of `model` (one root), how many hooves of each frame stand on
+    the ground: within `tolerance` leg lengths of it, above or below. The ground and the leg length
+    are the first articulation's (`hoof_heights`): its frames' lowest hooves' median height (a
+    frame can have every hoof off the ground; most do not)."""
+    heights, leg_length = hoof_heights(ctx, model, articulations[0])
+    ground = heights.min(1).values.median()
+    counts = [((hoof_heights(ctx, model, a)[0] if k else heights) - ground).abs() <= tolerance * leg_length for k, a in enumerate(articulations)]
+    return torch.stack(counts).sum(-1)
 
 
 # --------------------------------------------------------------------------- grid search of bone groups
