@@ -897,4 +897,66 @@ def test_the_ground_keeps_a_side_whose_exchange_would_lift_a_standing_hoof(monke
             other.articulation.copy_(other.to_raw(angles))
         monkeypatch.setattr(searches, "shading_costs", lambda ctx, m, targets, seed, model=model: torch.full((frames,), 0.5 if m is model else 0.2))
         entry = choose_leg_sides(ctx, model, None, 0, exchanged={"front": other})["front"]
-        assert entry["choice"] == choice and entry["vetoed"] == vetoed
+        assert entry["choice"] == choice and entry["vetoed"] == vetoed and entry["exchanged"] == [pytest.approx(0.2)] * frames  # the costs before the veto
+
+
+def test_the_ground_term_prices_a_lifted_hoof_among_the_lowest_and_its_gradient_matches_finite_differences():
+    """`ground_term` of the built-in animal standing: about 0; one knee bent 70 degrees in frame 1:
+    with `ground_hooves=4` that hoof's lift (by `hoof_heights`), with 3 the lifted hoof is not among
+    the three lowest. Its gradient in the bent knee's flexion against central differences."""
+    import math
+
+    from ponymitsuba.rig.skeleton import FRONT_LEFT, mid_bone
+    from ponymitsuba.train.fit.objective import ground_term
+    from ponymitsuba.train.fit.searches import hoof_heights
+
+    ctx, model = _side_view(FitConfig(ground_hooves=4), 32, 2)
+    angles = model.to_angles(model.articulation.detach())
+    angles[1, mid_bone(FRONT_LEFT), 0] = math.radians(70.0)
+    bent = model.to_raw(angles)
+    heights, leg_length = hoof_heights(ctx, model, bent)
+
+    def term(raw, hooves=4):
+        ctx.cfg.ground_hooves = hooves
+        value = ground_term(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(raw)))
+        return value if raw.requires_grad else value.detach()
+
+    level = term(model.articulation.detach())
+    assert float(level.abs().max()) < 0.05
+    lift = float((heights[1, 0] - heights[1, 1:].min()) / leg_length)
+    assert lift > 0.2
+    assert float(term(bent)[1]) == pytest.approx(lift + float(level[1]), abs=0.02)
+    assert float(term(bent, 3)[1]) < 0.05 and float(term(bent)[0]) == pytest.approx(float(level[0]), abs=1e-5)
+    raw = bent.clone().requires_grad_(True)
+    term(raw)[1].backward()
+    analytic = float(raw.grad[1, mid_bone(FRONT_LEFT), 0])
+    eps = 1e-2
+    plus, minus = bent.clone(), bent.clone()
+    plus[1, mid_bone(FRONT_LEFT), 0] += eps
+    minus[1, mid_bone(FRONT_LEFT), 0] -= eps
+    numeric = float(term(plus)[1] - term(minus)[1]) / (2 * eps)
+    assert abs(analytic) > 0.01 and analytic == pytest.approx(numeric, rel=0.02)
+
+
+def test_ground_weight_adds_the_ground_term_to_the_steps_and_the_searches_scores(fitted, tmp_path, monkeypatch):
+    """`ground_weight`: the ground term is priced in the Adam steps' loss (`clip_loss`) and in the
+    searches' frame costs (`frame_costs`), with `ground_hooves`."""
+    from ponymitsuba.train.fit import objective
+
+    calls = []
+    real = objective.ground_term
+
+    def recording(ctx, model, vertices):
+        calls.append((ctx.cfg.ground_hooves, vertices.requires_grad, len(vertices)))
+        return real(ctx, model, vertices)
+
+    monkeypatch.setattr(objective, "ground_term", recording)
+    root, mesh, _ = fitted
+    short = dict(hypotheses=1, coarse_candidates=1, coarse_steps=2, fine_steps=2, fine_race_steps=0, polish_steps=0, leg_swaps=True)
+    fit_clip(root / "clip", mesh, tmp_path / "on", _tiny_schedule(ground_weight=0.05, ground_hooves=2, **short), show_progress=False)
+    assert {hooves for hooves, _, _ in calls} == {2}
+    assert (3, True) in {(n, grad) for _, grad, n in calls}  # an Adam step's loss: the clip's 3 frames, differentiated
+    assert (4 * 3, False) in {(n, grad) for _, grad, n in calls}  # the leg exchange's 4 variants of each frame, scored
+    for bad in ({"ground_weight": -0.1}, {"ground_hooves": 1}, {"ground_hooves": 5}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)

@@ -27,7 +27,7 @@ from ponymitsuba.rig.skeleton import (
     top_bone,
 )
 from ponymitsuba.rig.tail import HANGING_TAIL_DROP, is_hanging_tail
-from ponymitsuba.train.fit.context import TIP_LANDMARKS, FitContext, Targets
+from ponymitsuba.train.fit.context import FitContext, Targets
 from ponymitsuba.train.fit.model import ClipModel
 from ponymitsuba.train.fit.objective import frame_costs
 
@@ -110,6 +110,7 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     chosen = {}
     for pair, other in exchanged.items():
         costs = torch.stack([own, shading_costs(ctx, other, targets, seed)])  # [2, T]
+        logged = costs[1].tolist()  # (before a veto: the log stays plain JSON)
         bones = [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
         vetoed = torch.zeros(frames, dtype=torch.bool)
         if tolerance is not None:
@@ -127,24 +128,16 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
         frames_taken = choice.nonzero().flatten()
         for bone in bones:
             model.articulation[frames_taken, bone] = other.articulation[frames_taken, bone]
-        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": costs[1].tolist(), "gain": gain, "needed": needed,
+        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": logged, "gain": gain, "needed": needed,
                         "vetoed": vetoed.nonzero().flatten().tolist()}
     return chosen
 
 
 def hoof_heights(ctx: FitContext, model: ClipModel, articulation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The hooves (`TIP_LANDMARKS`' first four) of `model` posed with `articulation` [T, 20, 3] (raw):
-    their heights [T, 4] along the mean over the frames of the root's up (rest +y; the camera is
-    static, so one ground plane serves the clip) and the leg length [] they are measured in (hoof to
-    the leg's upper landmark, the mean over the legs and frames)."""
-    from ponymitsuba.mesh.landmarks import NAMES
-    from ponymitsuba.rig.rotations import axis_angle_to_matrix
+    """`objective.hoof_heights` of `model` posed with `articulation` [T, 20, 3] (raw): heights [T, 4], leg length []."""
+    from ponymitsuba.train.fit.objective import hoof_heights as heights_of
 
-    vertices = model.vertices(ctx.rest, rotations=model.to_angles(articulation)).detach()  # [T, V, 3]
-    hooves = vertices[:, ctx.end_vertices[:4]]  # [T, 4, 3]
-    uppers = vertices[:, [ctx.landmarks[NAMES.index(name.replace("_hoof", "_upper"))] for name in TIP_LANDMARKS[:4]]]  # [T, 4, 3]
-    up = axis_angle_to_matrix(model.root_rotation.detach())[:, :, 1].mean(0)  # [3]
-    return hooves @ (up / up.norm()), (hooves - uppers).norm(dim=-1).mean()
+    return heights_of(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(articulation)).detach())
 
 
 def grounded_hooves(ctx: FitContext, model: ClipModel, articulations: list[torch.Tensor], tolerance: float) -> torch.Tensor:
