@@ -837,17 +837,23 @@ def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_c
     assert log["seconds"]["leg_sides"] > 0
     assert sum(r[0] for r in runs) == run_length(cfg)
     FitConfig(leg_side_steps=3, fine_race_steps=0).validate()  # also after a race of the whole fine stage
-    for bad in ({"leg_side_steps": -1}, {"leg_side_kind": "l3"}, {"leg_side_switch_cost": -0.1}, {"leg_side_significance": -1.0},
-                {"leg_side_ground_tolerance": 0.0}, {"leg_side_ground_tolerance": float("nan")}):
+    for bad in ({"leg_side_steps": -1}, {"leg_side_kind": "l3"}, {"leg_side_switch_cost": -0.1}, {"leg_side_significance": -1.0}):
         with pytest.raises(InputError, match=next(iter(bad))):
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
+
+
+def _hoof_heights(ctx, model, raw):
+    """`objective.hoof_heights` of `model` posed with the raw articulation `raw` [T, 20, 3] (detached)."""
+    from ponymitsuba.train.fit.objective import hoof_heights
+
+    heights, leg_length = hoof_heights(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(raw)))
+    return heights.detach(), leg_length
 
 
 def test_hoof_heights_of_a_standing_animal_are_level_and_a_bent_leg_lifts_its_hoof():
     """`hoof_heights` on the built-in animal standing (every bone at 0, the root turned to the side
     and rolled, so its up is not the world's): the four hooves level, the leg length the rest
-    landmarks' mean hoof-to-upper distance; one knee bent 70 degrees lifts that hoof alone, and
-    `grounded_hooves` counts it off the ground in the frame where it is bent."""
+    landmarks' mean hoof-to-upper distance; one knee bent 70 degrees lifts that hoof alone."""
     import math
 
     import numpy as np
@@ -855,14 +861,13 @@ def test_hoof_heights_of_a_standing_animal_are_level_and_a_bent_leg_lifts_its_ho
 
     from ponymitsuba.mesh.landmarks import NAMES
     from ponymitsuba.rig.skeleton import FRONT_LEFT, mid_bone
-    from ponymitsuba.train.fit.searches import grounded_hooves, hoof_heights
 
     ctx, model = _side_view(FitConfig(), 32, 2)
     with torch.no_grad():
         model.root_rotation[:, 0] = 0.3  # the body's up tilted off the world's
         model.root_translation[:, 1] = 0.7
     standing = model.articulation.detach().clone()
-    heights, leg_length = hoof_heights(ctx, model, standing)
+    heights, leg_length = _hoof_heights(ctx, model, standing)
     rest = ctx.rest.detach().numpy()
     expected = np.mean([np.linalg.norm(rest[ctx.landmarks[NAMES.index(f"{leg}_hoof")]] - rest[ctx.landmarks[NAMES.index(f"{leg}_upper")]])
                         for leg in ("front_left", "back_left", "back_right", "front_right")])
@@ -870,34 +875,8 @@ def test_hoof_heights_of_a_standing_animal_are_level_and_a_bent_leg_lifts_its_ho
     assert float((heights - heights.mean()).abs().max()) < 0.05 * float(leg_length)
     angles = model.to_angles(standing)
     angles[1, mid_bone(FRONT_LEFT), 0] = math.radians(70.0)
-    bent = model.to_raw(angles)
-    lifted = (hoof_heights(ctx, model, bent)[0] - heights) / leg_length  # [T, 4] leg lengths
+    lifted = (_hoof_heights(ctx, model, model.to_raw(angles))[0] - heights) / leg_length  # [T, 4] leg lengths
     assert float(lifted[1, 0]) > 0.2 and float(lifted[0].abs().max()) < 1e-4 and float(lifted[1, 1:].abs().max()) < 0.01  # (skinning shares a little)
-    assert grounded_hooves(ctx, model, [standing, bent], 0.1).tolist() == [[4, 4], [4, 3]]
-
-
-def test_the_ground_keeps_a_side_whose_exchange_would_lift_a_standing_hoof(monkeypatch):
-    """`leg_side_ground_tolerance`: the shading prefers the exchanged copy in every frame, and in
-    frames 3-4 the copy's front-left knee is bent off the ground: with the tolerance those two frames
-    keep their side (logged as vetoed), without it every frame takes the copy's pair."""
-    import math
-
-    import torch
-
-    from ponymitsuba.rig.skeleton import FRONT_LEFT, mid_bone
-    from ponymitsuba.train.fit import choose_leg_sides, searches
-
-    frames = 5
-    for tolerance, choice, vetoed in ((None, [1] * 5, []), (0.1, [1, 1, 1, 0, 0], [3, 4])):
-        ctx, model = _side_view(FitConfig(leg_side_switch_cost=0.0, leg_side_ground_tolerance=tolerance), 32, frames)
-        other = _side_view(FitConfig(), 32, frames)[1]
-        with torch.no_grad():
-            angles = other.to_angles(other.articulation.detach())
-            angles[3:, mid_bone(FRONT_LEFT), 0] = math.radians(70.0)
-            other.articulation.copy_(other.to_raw(angles))
-        monkeypatch.setattr(searches, "shading_costs", lambda ctx, m, targets, seed, model=model: torch.full((frames,), 0.5 if m is model else 0.2))
-        entry = choose_leg_sides(ctx, model, None, 0, exchanged={"front": other})["front"]
-        assert entry["choice"] == choice and entry["vetoed"] == vetoed and entry["exchanged"] == [pytest.approx(0.2)] * frames  # the costs before the veto
 
 
 def test_the_ground_term_prices_a_lifted_hoof_among_the_lowest_and_its_gradient_matches_finite_differences():
@@ -908,13 +887,12 @@ def test_the_ground_term_prices_a_lifted_hoof_among_the_lowest_and_its_gradient_
 
     from ponymitsuba.rig.skeleton import FRONT_LEFT, mid_bone
     from ponymitsuba.train.fit.objective import ground_term
-    from ponymitsuba.train.fit.searches import hoof_heights
 
     ctx, model = _side_view(FitConfig(ground_hooves=4), 32, 2)
     angles = model.to_angles(model.articulation.detach())
     angles[1, mid_bone(FRONT_LEFT), 0] = math.radians(70.0)
     bent = model.to_raw(angles)
-    heights, leg_length = hoof_heights(ctx, model, bent)
+    heights, leg_length = _hoof_heights(ctx, model, bent)
 
     def term(raw, hooves=4):
         ctx.cfg.ground_hooves = hooves

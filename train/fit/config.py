@@ -100,13 +100,6 @@ class FitConfig:
     ground_hooves: int = 4
     """How many hooves of every frame `ground_weight` asks to stand on one level: 4 for an animal
     standing, eating or idle, 2 for a walk or a trot (2-4)."""
-    leg_side_ground_tolerance: float | None = None
-    """Where `leg_side_steps` would exchange a pair in a frame, it keeps the frame's side if the
-    exchange leaves fewer hooves on the ground (`searches.grounded_hooves`: within this many leg
-    lengths of the clip's ground, the median of the frames' lowest hooves, along the root's mean
-    up). An exchanged pair puts the near leg on the far hoof's ray: seen from above the ground it
-    stands about 2 w tan(elevation) higher (w: the pair's half-separation), 0.37 leg lengths for
-    the built-in eat at 20 degrees, where the shading's reading was wrong. None: off."""
     propagate_reach: int = 3
     """Halfway through and at the end of the coarse stage, try in every frame each part's angles
     (the tail, each leg: all its bones and axes) from the frames up to this many away, and keep
@@ -255,8 +248,6 @@ class FitConfig:
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
         if not (self.leg_side_significance >= 0 and math.isfinite(self.leg_side_significance)):
             raise InputError(f"fit: leg_side_significance must be >= 0, got {self.leg_side_significance}")
-        if self.leg_side_ground_tolerance is not None and not (self.leg_side_ground_tolerance > 0 and math.isfinite(self.leg_side_ground_tolerance)):
-            raise InputError(f"fit: leg_side_ground_tolerance must be > 0 (or None: off), got {self.leg_side_ground_tolerance}")
         if not (self.ground_weight >= 0 and math.isfinite(self.ground_weight)):
             raise InputError(f"fit: ground_weight must be >= 0, got {self.ground_weight}")
         if int(self.ground_hooves) not in (2, 3, 4):

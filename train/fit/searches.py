@@ -102,7 +102,6 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     "exchanged"), the chosen frames' gain and what it had to exceed ("gain", "needed")."""
     from ponymitsuba.seeds import derive_seed
 
-    tolerance = ctx.cfg.leg_side_ground_tolerance
     own = shading_costs(ctx, model, targets, seed)  # [T], before any pair is taken: each copy differs from it by its own pair alone
     spread = (shading_costs(ctx, model, targets, derive_seed(seed, "leg_side_noise")) - own).square().mean()  # [] per frame
     frames = own.shape[0]
@@ -110,45 +109,18 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     chosen = {}
     for pair, other in exchanged.items():
         costs = torch.stack([own, shading_costs(ctx, other, targets, seed)])  # [2, T]
-        logged = costs[1].tolist()  # (before a veto: the log stays plain JSON)
-        bones = [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
-        vetoed = torch.zeros(frames, dtype=torch.bool)
-        if tolerance is not None:
-            taken_all = model.articulation.detach().clone()
-            taken_all[:, bones] = other.articulation[:, bones]
-            grounded = grounded_hooves(ctx, model, [model.articulation.detach(), taken_all], float(tolerance))  # [2, T]
-            vetoed = grounded[1] < grounded[0]
-            costs[1, vetoed] = math.inf  # a frame whose exchange lifts a standing hoof off the ground keeps its side
         choice = smooth_choice(costs, sides, ctx.cfg.leg_side_switch_cost / 2.0)  # [T]
         taken = choice.bool()
         gain = float((costs[0] - costs[1])[taken].sum())
         needed = ctx.cfg.leg_side_significance * math.sqrt(int(taken.sum()) * float(spread))
         if gain <= needed:  # (nothing taken: gain 0, needed 0)
             choice = torch.zeros_like(choice)
+        bones = [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
         frames_taken = choice.nonzero().flatten()
         for bone in bones:
             model.articulation[frames_taken, bone] = other.articulation[frames_taken, bone]
-        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": logged, "gain": gain, "needed": needed,
-                        "vetoed": vetoed.nonzero().flatten().tolist()}
+        chosen[pair] = {"choice": choice.tolist(), "own": costs[0].tolist(), "exchanged": costs[1].tolist(), "gain": gain, "needed": needed}
     return chosen
-
-
-def hoof_heights(ctx: FitContext, model: ClipModel, articulation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """`objective.hoof_heights` of `model` posed with `articulation` [T, 20, 3] (raw): heights [T, 4], leg length []."""
-    from ponymitsuba.train.fit.objective import hoof_heights as heights_of
-
-    return heights_of(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(articulation)).detach())
-
-
-def grounded_hooves(ctx: FitContext, model: ClipModel, articulations: list[torch.Tensor], tolerance: float) -> torch.Tensor:
-    """[A, T] per articulation [T, 20, 3] of `model` (one root), how many hooves of each frame stand on
-    the ground: within `tolerance` leg lengths of it, above or below. The ground and the leg length
-    are the first articulation's (`hoof_heights`): its frames' lowest hooves' median height (a
-    frame can have every hoof off the ground; most do not)."""
-    heights, leg_length = hoof_heights(ctx, model, articulations[0])
-    ground = heights.min(1).values.median()
-    counts = [((hoof_heights(ctx, model, a)[0] if k else heights) - ground).abs() <= tolerance * leg_length for k, a in enumerate(articulations)]
-    return torch.stack(counts).sum(-1)
 
 
 # --------------------------------------------------------------------------- grid search of bone groups
