@@ -916,25 +916,37 @@ def test_the_ground_term_prices_a_lifted_hoof_among_the_lowest_and_its_gradient_
     assert abs(analytic) > 0.01 and analytic == pytest.approx(numeric, rel=0.02)
 
 
-def test_ground_weight_adds_the_ground_term_to_the_steps_and_the_searches_scores(fitted, tmp_path, monkeypatch):
-    """`ground_weight`: the ground term is priced in the Adam steps' loss (`clip_loss`) and in the
-    searches' frame costs (`frame_costs`), with `ground_hooves`."""
+def test_ground_weight_adds_the_ground_term_to_the_steps_and_the_searches_scores(tmp_path):
+    """`ground_weight`: `clip_loss` (the Adam steps' loss) and `frame_costs` (the searches' scores)
+    of a model with one knee bent in frame 1 rise by the weight times `ground_term` with
+    `ground_hooves` (the same render seed, so the image terms are the same); bad values are refused."""
+    import math
+
+    import torch
+
+    from ponymitsuba.rig.skeleton import FRONT_LEFT, mid_bone
     from ponymitsuba.train.fit import objective
 
-    calls = []
-    real = objective.ground_term
-
-    def recording(ctx, model, vertices):
-        calls.append((ctx.cfg.ground_hooves, vertices.requires_grad, len(vertices)))
-        return real(ctx, model, vertices)
-
-    monkeypatch.setattr(objective, "ground_term", recording)
-    root, mesh, _ = fitted
-    short = dict(hypotheses=1, coarse_candidates=1, coarse_steps=2, fine_steps=2, fine_race_steps=0, polish_steps=0, leg_swaps=True)
-    fit_clip(root / "clip", mesh, tmp_path / "on", _tiny_schedule(ground_weight=0.05, ground_hooves=2, **short), show_progress=False)
-    assert {hooves for hooves, _, _ in calls} == {2}
-    assert (3, True) in {(n, grad) for _, grad, n in calls}  # an Adam step's loss: the clip's 3 frames, differentiated
-    assert (4 * 3, False) in {(n, grad) for _, grad, n in calls}  # the leg exchange's 4 variants of each frame, scored
-    for bad in ({"ground_weight": -0.1}, {"ground_hooves": 1}, {"ground_hooves": 5}):
-        with pytest.raises(InputError, match=next(iter(bad))):
-            fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
+    ctx, model = _side_view(FitConfig(), 32, 2)
+    with torch.no_grad():
+        angles = model.to_angles(model.articulation.detach())
+        angles[1, mid_bone(FRONT_LEFT), 0] = math.radians(70.0)
+        model.articulation.copy_(model.to_raw(angles))
+        targets = _mask_targets(_target_alpha(ctx, model, model.to_angles(model.articulation), 32))
+        candidates = model.articulation.detach()[None]  # [1, T, 20, 3]
+        priced = {}
+        for weight, hooves in ((0.0, 4), (0.5, 4), (0.5, 3)):
+            ctx.cfg.ground_weight, ctx.cfg.ground_hooves = weight, hooves
+            loss = float(objective.clip_loss(ctx, model, targets, True, False, seed=3)[0])
+            costs = objective.frame_costs(ctx, model, targets, 3, candidates)[0]  # [T]
+            term = objective.ground_term(ctx, model, model.vertices(ctx.rest))  # [T]
+            priced[weight, hooves] = (loss, costs, term)
+    base_loss, base_costs, _ = priced[0.0, 4]
+    for hooves in (4, 3):
+        loss, costs, term = priced[0.5, hooves]
+        assert float(term[1]) > 0.2 if hooves == 4 else float(term[1]) < 0.05  # the lifted hoof is among the 4 lowest, not the 3
+        assert loss - base_loss == pytest.approx(0.5 * float(term.mean()), abs=1e-5)
+        assert torch.allclose(costs - base_costs, 0.5 * term, atol=1e-5)
+    for bad in ({"ground_weight": -0.1}, {"ground_weight": float("nan")}, {"ground_hooves": 1}, {"ground_hooves": 5}):
+        with pytest.raises(InputError, match=next(iter(bad))):  # refused before the clip is read
+            fit_clip(tmp_path / "no-clip", "builtin", tmp_path / "bad", FitConfig(**bad), show_progress=False)
