@@ -92,14 +92,6 @@ class FitConfig:
     must be: the sum of their gains must exceed this many times the spread of the same distance
     between two renders of the fit itself (other seeds), over as many frames; else the pair keeps its
     side. The sides of a clip whose legs barely cross differ by about that noise. 0: any gain."""
-    ground_weight: float = 0.0
-    """Weight of the ground term (`objective.ground_term`) in every loss the fit scores by: per frame,
-    how far its `ground_hooves` lowest hooves stand above the lowest (leg lengths, along the root's
-    mean up). For a clip whose animal stands or walks: a leg pair on the wrong side can cover the
-    silhouette only with a hoof in the air. 0: off (a gallop has frames with no hoof down)."""
-    ground_hooves: int = 4
-    """How many hooves of every frame `ground_weight` asks to stand on one level: 4 for an animal
-    standing, eating or idle, 2 for a walk or a trot (2-4)."""
     propagate_reach: int = 3
     """Halfway through and at the end of the coarse stage, try in every frame each part's angles
     (the tail, each leg: all its bones and axes) from the frames up to this many away, and keep
@@ -248,10 +240,6 @@ class FitConfig:
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
         if not (self.leg_side_significance >= 0 and math.isfinite(self.leg_side_significance)):
             raise InputError(f"fit: leg_side_significance must be >= 0, got {self.leg_side_significance}")
-        if not (self.ground_weight >= 0 and math.isfinite(self.ground_weight)):
-            raise InputError(f"fit: ground_weight must be >= 0, got {self.ground_weight}")
-        if int(self.ground_hooves) not in (2, 3, 4):
-            raise InputError(f"fit: ground_hooves must be 2, 3 or 4, got {self.ground_hooves}")
         if int(self.leg_side_steps) < 0:
             raise InputError(f"fit: leg_side_steps must be >= 0, got {self.leg_side_steps}")
         if not (self.leg_side_switch_cost >= 0 and math.isfinite(self.leg_side_switch_cost)):

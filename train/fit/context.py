@@ -98,7 +98,6 @@ class FitContext:
     search_faces: torch.Tensor | None = field(init=False)  # [F', 3] the search mesh's faces, indexing `search_vertices`
     tail_strand: object = field(init=False)  # `rig.tail.TailStrand` of a hanging tail (`FitConfig.tail_strand`), else None
     end_vertices: torch.Tensor = field(init=False)  # [6] indices into `rest`: the hooves, nose and tail tip (`TIP_LANDMARKS`)
-    landmarks: list[int] = field(init=False)  # the 20 `mesh.landmarks` (order `NAMES`): indices into `rest`
 
     def __post_init__(self) -> None:
         self.rest = self.instance.rest_vertices
@@ -107,8 +106,8 @@ class FitContext:
         self.search_vertices, self.search_faces = search_mesh(self.rest, self.faces, self.cfg.search_faces)
         from ponymitsuba.mesh.landmarks import NAMES, landmark_vertices
 
-        self.landmarks = landmark_vertices(self.rest.detach().numpy())
-        self.end_vertices = torch.tensor([self.landmarks[NAMES.index(name)] for name in TIP_LANDMARKS], dtype=torch.long)
+        landmarks = landmark_vertices(self.rest.detach().numpy())
+        self.end_vertices = torch.tensor([landmarks[NAMES.index(name)] for name in TIP_LANDMARKS], dtype=torch.long)
         self.tail_strand = None
         if self.cfg.tail_strand:
             from ponymitsuba.rig.tail import find_tail_strand, is_hanging_tail

@@ -63,32 +63,6 @@ def tip_term(ctx: FitContext, vertices: torch.Tensor, targets: Targets) -> torch
     return losses.tip_matching(uv, targets.frame_tips(), size)
 
 
-def hoof_heights(ctx: FitContext, model: ClipModel, vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The hooves (`TIP_LANDMARKS`' first four) of posed vertices [N, V, 3] of `model`: their heights
-    [N, 4] along the mean over the clip's frames of the root's up (rest +y; the camera is static, so
-    one ground plane serves the clip; not differentiated: the term moves the legs, not the plane)
-    and the leg length [] they are measured in (hoof to the leg's upper landmark, the mean over the
-    legs and frames, detached)."""
-    from ponymitsuba.mesh.landmarks import NAMES
-    from ponymitsuba.rig.rotations import axis_angle_to_matrix
-    from ponymitsuba.train.fit.context import TIP_LANDMARKS
-
-    hooves = vertices[:, ctx.end_vertices[:4]]  # [N, 4, 3]
-    uppers = vertices[:, [ctx.landmarks[NAMES.index(name.replace("_hoof", "_upper"))] for name in TIP_LANDMARKS[:4]]]  # [N, 4, 3]
-    up = axis_angle_to_matrix(model.root_rotation.detach())[:, :, 1].mean(0)  # [3]
-    return hooves @ (up / up.norm()), (hooves - uppers).detach().norm(dim=-1).mean()
-
-
-def ground_term(ctx: FitContext, model: ClipModel, vertices: torch.Tensor) -> torch.Tensor:
-    """[N] per posed frame [N, V, 3], how far its `FitConfig.ground_hooves` lowest hooves stand above
-    the lowest, summed, in leg lengths (`hoof_heights`): 0 when they stand on one level. A leg pair
-    fitted on the wrong side puts the near leg's hoof on the far hoof's ray, about
-    2 w tan(elevation) above the ground seen from above it (w: the pair's half-separation)."""
-    heights, leg_length = hoof_heights(ctx, model, vertices)
-    lowest = heights.sort(dim=1).values[:, : int(ctx.cfg.ground_hooves)]  # [N, k]
-    return (lowest - lowest[:, :1]).sum(1) / leg_length
-
-
 def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: bool, shade: bool, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The loss of the whole clip (image terms, smoothness, regularisers of the stages that move
     the articulation) by one render with `seed`, and that render [T, R, R, 4] (detached)."""
@@ -100,9 +74,6 @@ def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: b
     if cfg.tip_weight > 0:
         terms["tips"] = tip_term(ctx, vertices, targets)
         per_frame = per_frame + cfg.tip_weight * terms["tips"]
-    if cfg.ground_weight > 0:
-        terms["ground"] = ground_term(ctx, model, vertices)
-        per_frame = per_frame + cfg.ground_weight * terms["ground"]
     loss = per_frame.mean()
     if frames > 1:
         loss = loss + cfg.smooth_weight * ((model.root_rotation[1:] - model.root_rotation[:-1]) ** 2).mean()
@@ -125,7 +96,7 @@ def score(ctx: FitContext, model: ClipModel, seed: int) -> float:
 
 
 def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, candidates: torch.Tensor, chunk: int = 8, spp: int = 4) -> torch.Tensor:
-    """Image loss [C, T] (with the tip and ground terms, `FitConfig.tip_weight`, `ground_weight`) of every frame of the clip posed with each raw
+    """Image loss [C, T] (with the tip term, `FitConfig.tip_weight`) of every frame of the clip posed with each raw
     articulation of `candidates` [C, T, 20, 3], rendered on the search mesh (`FitConfig.search_faces`) where there is one."""
     frames = candidates.shape[1]
     weights = model.weights(ctx.rest)
@@ -137,8 +108,6 @@ def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, 
         vertices = torch.cat([model.vertices(ctx.rest, weights=weights, rotations=model.to_angles(r)) for r in raw])
         repeated = targets.repeat(len(raw))
         tips = ctx.cfg.tip_weight * tip_term(ctx, vertices, repeated) if ctx.cfg.tip_weight > 0 else 0.0
-        if ctx.cfg.ground_weight > 0:
-            tips = tips + ctx.cfg.ground_weight * ground_term(ctx, model, vertices)
         if ctx.search_vertices is not None:
             vertices = vertices[:, ctx.search_vertices]
         image = render_clip(ctx, model, vertices, targets.resolution, ctx.shade, seed, spp=spp, faces=ctx.search_faces)
