@@ -123,6 +123,8 @@ __all__ = [
     "foot_skating",
     "ground_penetration",
     "leg_swap_rate",
+    "leg_pair_swaps",
+    "LANDMARK_LEG_PAIRS",
     "JOINT_LEFT_RIGHT_SWAP",
     "JOINT_FEET",
     "LANDMARK_LEFT_RIGHT_SWAP",
@@ -584,6 +586,27 @@ def _check_permutation(swap: Any, n: int, name: str) -> np.ndarray:
     return s
 
 
+def _swap_inputs(pred: Any, target: Any, visible: Any, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Checked keypoints (T, J, 2) twice and visibility (T, J) of the leg-swap statistics."""
+    p = _to_numpy(pred).astype(np.float64)
+    g = _to_numpy(target).astype(np.float64)
+    v = _to_numpy(visible)
+    if p.shape != g.shape or p.ndim not in (2, 3) or p.shape[-1] != 2:
+        raise InputError(
+            f"{name}: expected pred and target (T, J, 2) of one shape, got {p.shape} and {g.shape}"
+        )
+    if v.shape != p.shape[:-1]:
+        raise InputError(f"{name}: visible has shape {v.shape}, expected {p.shape[:-1]}")
+    if p.ndim == 2:
+        p, g, v = p[None], g[None], v[None]
+    vb = v.astype(bool)
+    if not np.all(np.isfinite(p)):
+        raise InputError(f"{name}: pred contains NaN or infinite values")
+    if not np.all(np.isfinite(g[vb])):
+        raise InputError(f"{name}: a visible target keypoint is NaN or infinite")
+    return p, g, vb
+
+
 def leg_swap_rate(
     pred: Any, target: Any, visible: Any, boxes_or_size: Any, swap: Any, alpha: float = 0.1
 ) -> float:
@@ -608,22 +631,7 @@ def leg_swap_rate(
             permutation of ``range(J)``.
     """
     name = "leg_swap_rate"
-    p = _to_numpy(pred).astype(np.float64)
-    g = _to_numpy(target).astype(np.float64)
-    v = _to_numpy(visible)
-    if p.shape != g.shape or p.ndim not in (2, 3) or p.shape[-1] != 2:
-        raise InputError(
-            f"{name}: expected pred and target (T, J, 2) of one shape, got {p.shape} and {g.shape}"
-        )
-    if v.shape != p.shape[:-1]:
-        raise InputError(f"{name}: visible has shape {v.shape}, expected {p.shape[:-1]}")
-    if p.ndim == 2:
-        p, g, v = p[None], g[None], v[None]
-    vb = v.astype(bool)
-    if not np.all(np.isfinite(p)):
-        raise InputError(f"{name}: pred contains NaN or infinite values")
-    if not np.all(np.isfinite(g[vb])):
-        raise InputError(f"{name}: a visible target keypoint is NaN or infinite")
+    p, g, vb = _swap_inputs(pred, target, visible, name)
     s = _check_permutation(swap, p.shape[1], name)
     correct, vb = _pck_correct(p, g, vb, boxes_or_size, alpha)
     correct_sw, _ = _pck_correct(p[:, s], g, vb, boxes_or_size, alpha)
@@ -634,6 +642,42 @@ def leg_swap_rate(
     # Same denominator per frame, so PCK rises strictly iff the correct count does.
     rises = correct_sw.sum(axis=1) > correct.sum(axis=1)
     return float(np.count_nonzero(rises & used)) / float(np.count_nonzero(used))
+
+
+def leg_pair_swaps(
+    pred: Any, target: Any, visible: Any, boxes_or_size: Any, pairs: dict | None = None, alpha: float = 0.1
+) -> dict[str, np.ndarray]:
+    """Per leg pair, the frames in which that pair alone is exchanged: PCK@alpha over the pair's
+    keypoints rises strictly when its left and right keypoints trade places.
+
+    `leg_swap_rate` exchanges every left/right twin at once, so it cannot say which pair a fit put
+    on its mirror side, nor in which frames; this does, pair by pair.
+
+    Args:
+        pred, target, visible, boxes_or_size, alpha: as for :func:`leg_swap_rate`.
+        pairs: ``{name: ((left, right), ...)}`` keypoint indices of each pair's twins
+            (default :data:`LANDMARK_LEG_PAIRS`: the front and back legs' hoof, knee and upper
+            landmarks).
+
+    Returns:
+        ``{name: (T,) bool}``; a frame with none of the pair's keypoints visible is False.
+
+    Raises:
+        InputError: as :func:`leg_swap_rate`, or a pair's index out of range or used twice.
+    """
+    name = "leg_pair_swaps"
+    p, g, vb = _swap_inputs(pred, target, visible, name)
+    pairs = LANDMARK_LEG_PAIRS if pairs is None else pairs
+    out = {}
+    for pair, twins in pairs.items():
+        ids = [int(i) for twin in twins for i in twin]
+        if len(set(ids)) != len(ids) or min(ids, default=0) < 0 or max(ids, default=0) >= p.shape[1]:
+            raise InputError(f"{name}: pair {pair!r} has indices {ids}: each must be in [0, {p.shape[1]}) and used once")
+        swap = _swap_legs([tuple(twin) for twin in twins], p.shape[1])
+        correct, _ = _pck_correct(p[:, ids], g[:, ids], vb[:, ids], boxes_or_size, alpha)
+        exchanged, _ = _pck_correct(p[:, swap][:, ids], g[:, ids], vb[:, ids], boxes_or_size, alpha)
+        out[pair] = exchanged.sum(axis=1) > correct.sum(axis=1)
+    return out
 
 
 def _swap_legs(pairs: Sequence[tuple[int, int]], n: int) -> tuple[int, ...]:
@@ -671,3 +715,14 @@ def _landmark_swap(names: Sequence[str]) -> tuple[int, ...]:
 LANDMARK_LEFT_RIGHT_SWAP: tuple[int, ...] = _landmark_swap(_LANDMARK_NAMES)
 """Permutation of the 20 mesh landmarks (``ponymitsuba.mesh.landmarks.NAMES``)
 pairing each left name with its right twin (legs and ears); others map to themselves."""
+
+
+def _landmark_leg_pairs(names: Sequence[str]) -> dict[str, tuple[tuple[int, int], ...]]:
+    index = {nm: i for i, nm in enumerate(names)}
+    return {end: tuple((index[f"{end}_left_{part}"], index[f"{end}_right_{part}"]) for part in ("hoof", "knee", "upper"))
+            for end in ("front", "back")}
+
+
+LANDMARK_LEG_PAIRS: dict[str, tuple[tuple[int, int], ...]] = _landmark_leg_pairs(_LANDMARK_NAMES)
+"""The front and back leg pairs' (left, right) landmark indices (hoof, knee, upper), for
+:func:`leg_pair_swaps`."""

@@ -25,11 +25,13 @@ def test_bench_fit_smoke(tmp_path, capsys):
     for key in ("mask_iou", "pck_all", "pck_visible", "leg_swap_rate"):
         assert 0.0 <= row[key] <= 1.0, (key, row)
     assert {"headings", "coarse", "fine"} <= row["phase_seconds"].keys()
+    assert set(row["pair_swaps"]) == {"front", "back"} and all(len(v) == 2 and set(v) <= {"0", "1"} for v in row["pair_swaps"].values())
     assert set(bench_fit.SUMMARISED) - {"pck_tail"} <= set(report["summary"]) <= set(bench_fit.SUMMARISED)  # the tail may be hidden in 2 frames
     assert report["summary"]["mask_iou"]["min"] == row["mask_iou"]
     assert report["fit_config"]["coarse_steps"] == 2
     table = (tmp_path / "out" / "fit_bench.md").read_text()
     assert "| walk |" in table and "**mean**" in table
+    assert f"| {row['pair_swaps']['front']} / {row['pair_swaps']['back']} |" in table
     # The rendered clip is cached: a second run renders nothing again.
     frame = tmp_path / "cache" / "walk" / "clip" / "0000000_rgb.png"
     written = frame.stat().st_mtime_ns

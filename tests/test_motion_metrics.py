@@ -17,9 +17,11 @@ from ponymitsuba.metrics import (
     JOINT_FEET,
     JOINT_LEFT_RIGHT_SWAP,
     LANDMARK_LEFT_RIGHT_SWAP,
+    LANDMARK_LEG_PAIRS,
     foot_contacts,
     foot_skating,
     ground_penetration,
+    leg_pair_swaps,
     leg_swap_rate,
     motion_distance,
     motion_diversity,
@@ -37,6 +39,8 @@ def test_new_names_exported():
         "foot_skating",
         "ground_penetration",
         "leg_swap_rate",
+        "leg_pair_swaps",
+        "LANDMARK_LEG_PAIRS",
         "JOINT_LEFT_RIGHT_SWAP",
         "JOINT_FEET",
         "LANDMARK_LEFT_RIGHT_SWAP",
@@ -404,6 +408,65 @@ def test_leg_swap_rate_errors():
         leg_swap_rate(pred, bad_t, visible, 10.0, SWAP3)
     with pytest.raises(InputError):
         leg_swap_rate(pred, target, visible, 0.0, SWAP3)  # non-positive normaliser
+
+
+# --------------------------------------------------------------------------
+# leg_pair_swaps
+# --------------------------------------------------------------------------
+
+# Four keypoints on a line 10 apart: pair "a" is (0, 1), pair "b" is (2, 3).
+# Normaliser 10, alpha 0.1: a keypoint is correct within distance 1.
+PAIRS4 = {"a": ((0, 1),), "b": ((2, 3),)}
+TARGET4 = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 0.0]])
+
+
+def test_leg_pair_swaps_hand_computed():
+    # frame 0: exact -> neither pair.
+    # frame 1: a exchanged, b exact -> a (PCK over a: 0/2 -> 2/2), not b.
+    # frame 2: both exchanged -> both.
+    # frame 3: a exchanged with kp0 invisible: kp1's pred sits on kp0's target, 0/1; exchanged,
+    #          kp1 gets pred[0] = (10, 0), 1/1 -> a. b exchanged but invisible -> not b.
+    # frame 4: a's pred 0.5 off each side, b both at kp2's target: b exchanged gives 1/2 either
+    #          way -> not strict, not b.
+    pred = np.stack([TARGET4, TARGET4[[1, 0, 2, 3]], TARGET4[[1, 0, 3, 2]], TARGET4[[1, 0, 3, 2]],
+                     TARGET4 + [[0.5, 0.0], [-0.5, 0.0], [0.0, 0.0], [-10.0, 0.0]]])
+    target = np.stack([TARGET4] * 5)
+    visible = np.ones((5, 4), dtype=bool)
+    visible[3, 0] = False
+    visible[3, 2:] = False
+    swaps = leg_pair_swaps(pred, target, visible, 10.0, PAIRS4)
+    assert set(swaps) == {"a", "b"}
+    assert swaps["a"].tolist() == [False, True, True, True, False]
+    assert swaps["b"].tolist() == [False, False, True, False, False]
+    # One frame, (J, 2): the same as frame 2.
+    assert {k: v.tolist() for k, v in leg_pair_swaps(pred[2], target[2], visible[2], 10.0, PAIRS4).items()} == {"a": [True], "b": [True]}
+
+
+def test_leg_pair_swaps_default_pairs_are_the_legs_landmarks():
+    for end, twins in LANDMARK_LEG_PAIRS.items():
+        assert [(NAMES[a], NAMES[b]) for a, b in twins] == [
+            (f"{end}_left_{part}", f"{end}_right_{part}") for part in ("hoof", "knee", "upper")]
+    # The 20 landmarks far apart; the back pair exchanged in frame 1 only.
+    target = np.stack([np.arange(20.0)[:, None] * np.array([[50.0, 0.0]])] * 2)
+    pred = target.copy()
+    for a, b in LANDMARK_LEG_PAIRS["back"]:
+        pred[1, [a, b]] = target[1, [b, a]]
+    swaps = leg_pair_swaps(pred, target, np.ones((2, 20), dtype=bool), 10.0)
+    assert swaps["front"].tolist() == [False, False]
+    assert swaps["back"].tolist() == [False, True]
+
+
+def test_leg_pair_swaps_errors():
+    visible = np.ones((1, 4), dtype=bool)
+    for bad in ({"a": ((0, 4),)}, {"a": ((0, 0),)}, {"a": ((0, 1), (1, 2))}, {"a": ((-1, 1),)}):
+        with pytest.raises(InputError, match="leg_pair_swaps"):
+            leg_pair_swaps(TARGET4[None], TARGET4[None], visible, 10.0, bad)
+    with pytest.raises(InputError, match="leg_pair_swaps"):
+        leg_pair_swaps(TARGET4[None], TARGET4[None, :3], visible, 10.0, PAIRS4)
+    bad_pred = TARGET4[None].copy()
+    bad_pred[0, 1, 0] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        leg_pair_swaps(bad_pred, TARGET4[None], visible, 10.0, PAIRS4)
 
 
 # --------------------------------------------------------------------------

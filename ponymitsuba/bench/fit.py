@@ -15,8 +15,8 @@ clip is fitted by `fit_clip` with one `FitConfig` (the defaults, or --set KEY=VA
 by `fit_score` from poses.json and meshes/ alone: mask IoU, PCK@0.1 over the 20 landmarks
 (occluded ones included, "all") and over the visible ones (the paper's), the leg-swap rate
 (`metrics.leg_swap_rate`: the share of frames whose PCK rises when the left and right legs'
-landmarks are exchanged), the visible PCK of the legs' 12 landmarks and of the tail's (`part_pck`)
-and the seconds of each phase (metrics.json's `search.seconds`). Per clip and summarised (min,
+landmarks are exchanged; per pair, the frames in which it alone is: `metrics.leg_pair_swaps`), the
+visible PCK of the legs' 12 landmarks and of the tail's (`part_pck`) and the seconds of each phase (metrics.json's `search.seconds`). Per clip and summarised (min,
 mean; with --seeds N each clip is fitted with N seeds and the summary gains the spread between a
 clip's seeds). Written under --out: fit_bench.json, fit_bench.md (both after each fit), and each
 clip's fit in fits/<clip>/ (fits/<clip>@seed<S>/ for the seeds after the first; reused by a later
@@ -138,7 +138,7 @@ def clip_scores(fit_dir: Path, clip_dir: Path) -> dict:
     """The benchmark's figures of one fit, from its files: mask IoU, PCK@0.1 over all and over the
     visible landmarks, the leg-swap rate, and the fit's seconds (in all and per phase)."""
     from ponymitsuba.fit_score import fit_keypoints, score_fit
-    from ponymitsuba.metrics import LANDMARK_LEFT_RIGHT_SWAP, leg_swap_rate, pck
+    from ponymitsuba.metrics import LANDMARK_LEFT_RIGHT_SWAP, leg_pair_swaps, leg_swap_rate, pck
 
     scores = score_fit(fit_dir, clip_dir)
     keypoints = fit_keypoints(fit_dir, clip_dir)
@@ -150,6 +150,9 @@ def clip_scores(fit_dir: Path, clip_dir: Path) -> dict:
         row["pck_all"] = pck(predicted, target, every, boxes)
         row["pck_visible"] = scores["pck@0.1"]
         row["leg_swap_rate"] = leg_swap_rate(predicted, target, every, boxes, LANDMARK_LEFT_RIGHT_SWAP)
+        # Which pair is on its mirror side in which frames ("0011100000": frames 2-4), for the diagnoses of a cue.
+        row["pair_swaps"] = {pair: "".join("1" if x else "0" for x in frames)
+                             for pair, frames in leg_pair_swaps(predicted, target, every, boxes).items()}
         row.update(part_pck(predicted, target, visible, boxes))
     return row
 
@@ -281,16 +284,17 @@ def _cell(value) -> str:
 
 def markdown_table(report: dict) -> str:
     """The per-clip rows and the summary as a Markdown table (phase seconds in the last column)."""
-    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase | front / back pair exchanged |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     seeded = len({row["clip"] for row in report["rows"]}) < len(report["rows"])
     for row in report["rows"]:
         phases = ", ".join(f"{k} {v:.0f}" for k, v in row["phase_seconds"].items())
         name = f"{row['clip']} (seed {row['fit_seed']})" if seeded else row["clip"]
-        lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} |")
+        pairs = " / ".join(row["pair_swaps"].get(k, "-") for k in ("front", "back")) if "pair_swaps" in row else "-"
+        lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} | {pairs} |")
     for stat in ("min", "mean") + (("spread",) if seeded else ()):
         cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in SUMMARISED]
-        lines.append(f"| **{stat}** | " + " | ".join(cells) + " | |")
+        lines.append(f"| **{stat}** | " + " | ".join(cells) + " | | |")
     return "\n".join(lines)
 
 
