@@ -73,7 +73,8 @@ def test_fit_from_masks_and_shading(gallop):
     assert len(list((root / "fit" / "overlays").glob("*.png"))) == 10 and (root / "fit" / "overlays.mp4").stat().st_size > 0
     print(f"issue 5 acceptance (IoU and PCK >= 0.85, < 600 s): {'met' if scores['mask_iou'] >= 0.85 and scores['pck@0.1'] >= 0.85 and seconds < 600 else 'not met'}")
     # Measured with the tip term and the symmetric rig (the defaults since 2026-12-21's evening, chosen on the fit
-    # benchmark's table): 0.870 / 0.770 (1 run; the legs off in part, none exchanged, the tail right in every frame).
+    # benchmark's table): 0.870 / 0.770 (the legs off in part, none exchanged, the tail right in every frame),
+    # 0.865 / 0.871, 0.858 / 0.787 and 0.850 / 0.747 (4 runs, 2026-12-21 and -22; 410-511 s).
     # With the tail switches alone (split_tail_search, tail_strand; the defaults since 2026-12-17): 0.851 / 0.888
     # and 0.877 / 0.882 (2 runs). Before them, every finalist finished, rig weight 1 and propagation: README clip
     # 0.875-0.898 and 0.854-0.955 (5 runs); this clip 0.884, 0.888.
