@@ -32,7 +32,7 @@ from ponymitsuba.fit_score import fit_keypoints
 from ponymitsuba.metrics import leg_pair_swaps
 from ponymitsuba.rig.skeleton import NUM_SPINE_BONES
 from ponymitsuba.rig.skinning import posed_joints
-from train.fit.searches import LEG_SWAPS, LIBRARY_GAITS, LIBRARY_LEADS, mirrored_legs, pose_library
+from train.fit.searches import LEG_SWAPS, LIBRARY_GAITS, LIBRARY_LEADS, mirrored_legs, pose_library, smooth_choice
 
 LEG_JOINTS = list(range(9, 21))  # the 21-joint skeleton's legs: 9 + 3 l .. 11 + 3 l
 PHASE_STEPS = range(-3, 4)
@@ -56,24 +56,19 @@ def prior_choice(skeleton, angles: torch.Tensor, switch_cost: float) -> tuple[li
     variants = leg_positions(skeleton, torch.stack([mirrored_legs(angles, s) for s in LEG_SWAPS]))  # [S, T, 36]
     dist = ((lib[:, :, None, None] - variants[None, None]) ** 2).sum(-1)  # [M, P, S, T]
     t = torch.arange(frames)
-    change = switch_cost * (torch.arange(len(LEG_SWAPS))[:, None] != torch.arange(len(LEG_SWAPS))[None]).float()
+    swaps = len(LEG_SWAPS)
+    # One-hot values: smooth_choice's squared jump is 2 for a change of exchange, 0 for none.
+    one_hot = torch.eye(swaps)[:, None].expand(swaps, frames, swaps)  # [S, T, S]
     best = None
     for step in PHASE_STEPS:
         for phase0 in range(phases):
-            cost = dist[:, (phase0 + step * t) % phases, :, t].permute(1, 0, 2)  # [M, T, S]
-            acc, back = cost[:, 0].clone(), []
-            for k in range(1, frames):
-                total = acc[:, :, None] + change  # [M, S_from, S_to]
-                back.append(total.argmin(1))
-                acc = total.min(1).values + cost[:, k]
-            m = int(acc.min(1).values.argmin())
-            value = float(acc[m].min())
-            if best is None or value < best[0]:
-                path = [int(acc[m].argmin())]
-                for b in reversed(back):
-                    path.append(int(b[m, path[-1]]))
-                motion = f"{LIBRARY_GAITS[m // leads]}, {LIBRARY_LEADS[m % leads]} lead, phase0 {phase0}/{phases} step {step}"
-                best = (value, path[::-1], float(cost[m, :, 0].sum()), motion)
+            cost = dist[:, (phase0 + step * t) % phases, :, t].permute(1, 2, 0)  # [M, S, T]
+            for m in range(gaits * leads):
+                choice = smooth_choice(cost[m], one_hot, switch_cost / 2)  # [T]
+                value = float(cost[m, choice, t].sum()) + switch_cost * int((choice[1:] != choice[:-1]).sum())
+                if best is None or value < best[0]:
+                    motion = f"{LIBRARY_GAITS[m // leads]}, {LIBRARY_LEADS[m % leads]} lead, phase0 {phase0}/{phases} step {step}"
+                    best = (value, choice.tolist(), float(cost[m, 0].sum()), motion)
     value, path, as_fitted, motion = best
     return path, value, as_fitted, motion
 
