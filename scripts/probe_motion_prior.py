@@ -6,7 +6,7 @@ motion VAE trained here learns. For every finished fit it compares each frame's 
 leg pair as fitted or exchanged (`mirrored_legs`), to the best library motion (a gait, a lead, a
 phase at frame 0, a phase step of -3..3 / 24 a frame), in the legs' joint positions with the spine
 at rest (so the root and spine, which the exchanges leave alone, drop out), in body lengths. The
-exchanges are chosen per frame by dynamic programming with a cost per change; the choice is then
+exchanges are chosen per frame by the fit's dynamic programme (`searches.smooth_choice`) with a cost per change; the choice is then
 checked against the ground truth (`metrics.leg_pair_swaps`): a pair-frame is *fixed* when the
 prior exchanges a pair that was on its mirror side and *broken* when it exchanges a right one.
 
