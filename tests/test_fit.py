@@ -840,3 +840,57 @@ def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_c
     for bad in ({"leg_side_steps": -1}, {"leg_side_kind": "l3"}, {"leg_side_switch_cost": -0.1}, {"leg_side_significance": -1.0}):
         with pytest.raises(InputError, match=next(iter(bad))):
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
+
+
+def test_search_rgb_weight_weighs_the_shading_in_the_discrete_choices_alone():
+    """`search_rgb_weight` scales the RGB term of `frame_costs` (and of `score`) and nothing else: the
+    costs are linear in it by the same render, the gradient steps' `clip_loss` keeps `rgb_weight`,
+    and at a heavy weight the frames with a leg pair exchanged cost more than the right pose in
+    every frame whose legs are apart (frame 2's swing 5 degrees apart: the exchange is within the
+    render's noise), by more than at weight 0 (the silhouettes alone)."""
+    import copy
+
+    import torch
+
+    from ponymitsuba.train.fit import Targets, clip_loss, frame_costs, mirrored_legs, render_clip, score
+
+    resolution, frames = 96, 4
+    ctx, model = _side_view(FitConfig(), resolution, frames)
+    with torch.no_grad():
+        model.light_direction.copy_(torch.tensor([0.6, 0.5, 0.4]))
+        truth = model.to_raw(_crossing_legs(frames))
+        image = render_clip(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(truth)), resolution, True, seed=3, spp=32)
+    alpha = image[..., 3]
+    masks = _mask_targets(alpha)
+    targets = Targets(masks.masks, masks.dts, image[..., :3] / alpha.clamp(min=1e-3)[..., None] * masks.masks[..., None], resolution)
+    candidates = torch.stack([truth, mirrored_legs(truth, ("front",)), mirrored_legs(truth, ("back",))])  # [3, T, 20, 3]
+    costs = {}
+    with torch.no_grad():
+        for weight in (0.0, 1.0, 10.0):
+            ctx.cfg.search_rgb_weight = weight
+            costs[weight] = frame_costs(ctx, model, targets, 5, candidates)  # [3, T]
+        torch.testing.assert_close(costs[10.0] - costs[0.0], 10.0 * (costs[1.0] - costs[0.0]), rtol=1e-4, atol=1e-6)
+        ctx.cfg.search_rgb_weight = None
+        torch.testing.assert_close(frame_costs(ctx, model, targets, 5, candidates), costs[1.0])  # None: rgb_weight (1)
+    apart = [0, 1, 3]
+    margin = {weight: (c[1:] - c[0])[:, apart] for weight, c in costs.items()}  # [2, 3]: exchanged minus right
+    assert (margin[10.0] > 0).all(), costs[10.0]
+    assert (margin[10.0] > margin[0.0]).all(), (margin[10.0], margin[0.0])
+    posed = copy.deepcopy(model)
+    with torch.no_grad():
+        posed.articulation.copy_(candidates[1])
+    ctx.fine = targets
+    default_loss, _ = clip_loss(ctx, posed, targets, True, True, 7)
+    default_score = score(ctx, posed, 7)
+    ctx.cfg.search_rgb_weight = 10.0
+    with torch.no_grad():
+        torch.testing.assert_close(clip_loss(ctx, posed, targets, True, True, 7)[0], default_loss)  # gradient steps: rgb_weight
+    assert score(ctx, posed, 7) > default_score  # the finalists' score weighs the shading as the searches do
+
+
+@pytest.mark.parametrize("settings, message", [({"search_rgb_weight": float("nan")}, "search_rgb_weight"), ({"search_rgb_weight": -1.0}, "search_rgb_weight"),
+                                               ({"rgb_weight": 0.0, "search_rgb_weight": 3.0}, "needs rgb_weight"), ({"rgb_weight": float("inf")}, "rgb_weight")])
+def test_bad_rgb_weights_are_refused(settings, message):
+    with pytest.raises(InputError, match=message):
+        FitConfig(**settings).validate()
+    assert FitConfig(search_rgb_weight=4.0).choice_rgb_weight == 4.0 and FitConfig(rgb_weight=2.0).choice_rgb_weight == 2.0

@@ -163,6 +163,13 @@ class FitConfig:
     rgb_weight: float = 1.0
     """Weight of the RGB loss, by default L1 on the intersection of the eroded masks (0: mask-only fit, no light
     or albedo)."""
+    search_rgb_weight: float | None = None
+    """Weight of the RGB loss in the scores of the fit's discrete choices alone: the searches' per-frame costs
+    (`objective.frame_costs`: poses, bone grids, leg exchanges, propagation) and the finalists' and restarts'
+    scores (`objective.score`); the gradient steps keep `rgb_weight`. A left and a right leg cast nearly the
+    same silhouette, and the choice between them is made by these scores; a heavy shading term in the
+    gradient steps bends real footage's silhouettes toward an albedo that cannot explain its coat.
+    None: `rgb_weight`. Needs `rgb_weight` > 0 (the light and albedo are fitted only then)."""
     rgb_kind: str = "l1"
     """Distance of the RGB loss (`losses.image_loss`): "l1", "l2", "charbonnier", "ssim", "ms_ssim" or "gradient"."""
     rgb_space: str = "linear"
@@ -236,6 +243,13 @@ class FitConfig:
         for name in ("lr", "fine_lr"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
+        if not (self.rgb_weight >= 0 and math.isfinite(self.rgb_weight)):
+            raise InputError(f"fit: rgb_weight must be >= 0, got {self.rgb_weight}")
+        if self.search_rgb_weight is not None:
+            if not (self.search_rgb_weight >= 0 and math.isfinite(self.search_rgb_weight)):
+                raise InputError(f"fit: search_rgb_weight must be None or >= 0, got {self.search_rgb_weight}")
+            if self.rgb_weight == 0 and self.search_rgb_weight > 0:
+                raise InputError("fit: search_rgb_weight > 0 needs rgb_weight > 0 (without an RGB loss no light or albedo is fitted)")
         if not (self.tip_weight >= 0 and math.isfinite(self.tip_weight)):
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
         if not (self.leg_side_significance >= 0 and math.isfinite(self.leg_side_significance)):
@@ -273,6 +287,11 @@ class FitConfig:
         """Whether every finalist makes the whole fine stage before the choice (`finish_finalists` with
         `fine_race_steps` 0 or at least `fine_steps`), so that no fine step is left after it."""
         return self.finish_finalists and (self.fine_race_steps <= 0 or self.fine_race_steps >= self.fine_steps)
+
+    @property
+    def choice_rgb_weight(self) -> float:
+        """The RGB loss's weight in the discrete choices' scores (`search_rgb_weight`, else `rgb_weight`)."""
+        return self.rgb_weight if self.search_rgb_weight is None else float(self.search_rgb_weight)
 
     @property
     def fits_roughness(self) -> bool:

@@ -38,8 +38,9 @@ def colour_distance(image: torch.Tensor, targets: Targets, settings) -> torch.Te
     return losses.image_loss(image[..., :3].permute(0, 3, 1, 2), targets.images.permute(0, 3, 1, 2), predicted, targets.masks, settings, weight=overlap)
 
 
-def image_terms(image: torch.Tensor, targets: Targets, cfg: FitConfig, shade: bool) -> tuple[torch.Tensor, dict]:
-    """Per-frame image loss [T] of renders [T, R, R, 4] (mask, two-sided DT, RGB), and its terms."""
+def image_terms(image: torch.Tensor, targets: Targets, cfg: FitConfig, shade: bool, rgb_weight: float | None = None) -> tuple[torch.Tensor, dict]:
+    """Per-frame image loss [T] of renders [T, R, R, 4] (mask, two-sided DT, RGB with `rgb_weight`,
+    default `cfg.rgb_weight`), and its terms."""
     predicted = image[..., 3]  # [T, R, R]
     terms = {
         "mask": losses.mask_l2(predicted, targets.masks),
@@ -48,7 +49,7 @@ def image_terms(image: torch.Tensor, targets: Targets, cfg: FitConfig, shade: bo
     per_frame = cfg.mask_weight * terms["mask"] + cfg.dt_weight * terms["dt"]
     if shade:
         terms["rgb"] = colour_distance(image, targets, cfg.image_loss_settings())
-        per_frame = per_frame + cfg.rgb_weight * terms["rgb"]
+        per_frame = per_frame + (cfg.rgb_weight if rgb_weight is None else rgb_weight) * terms["rgb"]
     return per_frame, terms
 
 
@@ -63,14 +64,16 @@ def tip_term(ctx: FitContext, vertices: torch.Tensor, targets: Targets) -> torch
     return losses.tip_matching(uv, targets.frame_tips(), size)
 
 
-def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: bool, shade: bool, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: bool, shade: bool, seed: int,
+              rgb_weight: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The loss of the whole clip (image terms, smoothness, regularisers of the stages that move
-    the articulation) by one render with `seed`, and that render [T, R, R, 4] (detached)."""
+    the articulation) by one render with `seed`, and that render [T, R, R, 4] (detached); the RGB
+    term weighted by `rgb_weight` (default `FitConfig.rgb_weight`)."""
     cfg = ctx.cfg
     vertices = model.vertices(ctx.rest)
     frames = vertices.shape[0]
     image = render_clip(ctx, model, vertices, targets.resolution, shade, seed)
-    per_frame, terms = image_terms(image, targets, cfg, shade)
+    per_frame, terms = image_terms(image, targets, cfg, shade, rgb_weight)
     if cfg.tip_weight > 0:
         terms["tips"] = tip_term(ctx, vertices, targets)
         per_frame = per_frame + cfg.tip_weight * terms["tips"]
@@ -91,13 +94,15 @@ def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: b
 @torch.no_grad()
 def score(ctx: FitContext, model: ClipModel, seed: int) -> float:
     """The loss of `model` at the fine size, by one render with `seed` (models compared by the
-    same seed see the same samples)."""
-    return float(clip_loss(ctx, model, ctx.fine, True, ctx.shade, seed)[0])
+    same seed see the same samples), the RGB term weighted as the discrete choices weight it
+    (`FitConfig.choice_rgb_weight`)."""
+    return float(clip_loss(ctx, model, ctx.fine, True, ctx.shade, seed, ctx.cfg.choice_rgb_weight)[0])
 
 
 def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, candidates: torch.Tensor, chunk: int = 8, spp: int = 4) -> torch.Tensor:
-    """Image loss [C, T] (with the tip term, `FitConfig.tip_weight`) of every frame of the clip posed with each raw
-    articulation of `candidates` [C, T, 20, 3], rendered on the search mesh (`FitConfig.search_faces`) where there is one."""
+    """Image loss [C, T] (with the tip term, `FitConfig.tip_weight`, and the RGB term weighted by
+    `FitConfig.choice_rgb_weight`) of every frame of the clip posed with each raw articulation of
+    `candidates` [C, T, 20, 3], rendered on the search mesh (`FitConfig.search_faces`) where there is one."""
     frames = candidates.shape[1]
     weights = model.weights(ctx.rest)
     if ctx.cfg.tip_weight > 0:
@@ -111,5 +116,5 @@ def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, 
         if ctx.search_vertices is not None:
             vertices = vertices[:, ctx.search_vertices]
         image = render_clip(ctx, model, vertices, targets.resolution, ctx.shade, seed, spp=spp, faces=ctx.search_faces)
-        costs.append((image_terms(image, repeated, ctx.cfg, ctx.shade)[0] + tips).reshape(len(raw), frames))
+        costs.append((image_terms(image, repeated, ctx.cfg, ctx.shade, ctx.cfg.choice_rgb_weight)[0] + tips).reshape(len(raw), frames))
     return torch.cat(costs)
