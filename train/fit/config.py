@@ -169,7 +169,9 @@ class FitConfig:
     scores (`objective.score`); the gradient steps keep `rgb_weight`. A left and a right leg cast nearly the
     same silhouette, and the choice between them is made by these scores; a heavy shading term in the
     gradient steps bends real footage's silhouettes toward an albedo that cannot explain its coat.
-    None: `rgb_weight`. Needs `rgb_weight` > 0 (the light and albedo are fitted only then)."""
+    None: `rgb_weight`. Needs `rgb_weight` > 0 (the light and albedo are fitted only then). At 10 it kept a
+    real video's silhouettes but lost legs on the fit benchmark's quick subset (docs/experiments/
+    2026-12-22-fit-search-rgb-weight.md), hence off."""
     rgb_kind: str = "l1"
     """Distance of the RGB loss (`losses.image_loss`): "l1", "l2", "charbonnier", "ssim", "ms_ssim" or "gradient"."""
     rgb_space: str = "linear"
