@@ -17,14 +17,13 @@ from pathlib import Path
 
 import torch
 
-from ponymitsuba.rig.skeleton import leg_bones
+from ponymitsuba.rig.skeleton import LEG_BONES
 from train.fit.searches import LEG_PAIRS, mirrored_legs
 
 
 def roughness(angles: torch.Tensor, order: int) -> float:
     """Summed squared `order`-th differences over time of the legs' angles [T, 20, 3]."""
-    legs = [bone for leg in range(4) for bone in leg_bones(leg)]
-    series = angles[:, legs].flatten(1)
+    series = angles[:, list(LEG_BONES)].flatten(1)
     for _ in range(order):
         series = series[1:] - series[:-1]
     return float(series.square().sum())

@@ -17,6 +17,7 @@ from ponymitsuba.rig.skeleton import (
     BACK_ROOT,
     FRONT_LEFT,
     FRONT_RIGHT,
+    LEG_BONES,
     LEG_NAMES,
     LOINS,
     TAIL_BASE,
@@ -68,8 +69,7 @@ def swap_legs_where_better(ctx: FitContext, model: ClipModel, targets: Targets, 
     variants = torch.stack([mirrored_legs(raw, swap) for swap in LEG_SWAPS])  # [S, T, 20, 3]
     frames = raw.shape[0]
     costs = frame_costs(ctx, model, targets, seed, variants, chunk=len(LEG_SWAPS))  # [S, T]
-    legs = [bone for leg in range(len(LEG_NAMES)) for bone in leg_bones(leg)]
-    leg_angles = model.to_angles(variants)[:, :, legs].flatten(2)  # [S, T, 12 * 3]
+    leg_angles = model.to_angles(variants)[:, :, list(LEG_BONES)].flatten(2)  # [S, T, 12 * 3]
     choice = smooth_choice(costs, leg_angles, ctx.cfg.leg_swap_smoothness)  # [T]
     model.articulation.copy_(variants[choice, torch.arange(frames)])
     return choice.tolist()
