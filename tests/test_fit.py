@@ -67,6 +67,16 @@ def test_two_finalists_go_through_the_coarse_stage_and_the_lower_loss_goes_on(fi
     assert [r[:2] for r in runs].count((3, 48)) == (2 if finish else 1)  # fine stages (the only runs of 3 steps at 48 px)
 
 
+def test_each_finalist_is_logged_with_its_candidate_the_lowest_losses_first(fitted, tmp_path):
+    root, mesh, _ = fitted
+    cfg = _tiny_schedule(fine_steps=1, candidates=2)  # 2 headings and their twins: 4 candidates, 2 finalists
+    log = fit_clip(root / "clip", mesh, tmp_path / "candidates", cfg, show_progress=False)["search"]
+    candidates = log["candidates"]
+    assert len(candidates) == 4 and {c["depth_flipped"] for c in candidates} == {False, True}
+    order = sorted(range(4), key=lambda i: (candidates[i]["loss"], i))
+    assert [f["candidate"] for f in log["finalists"]] == order[:2]
+
+
 def _tiny_schedule(**settings) -> FitConfig:
     """A schedule of a few steps a stage (two headings, their twins, two finalists) with the
     discrete searches off, for the tests of the schedule's wiring; `settings` override it."""
@@ -336,10 +346,13 @@ def test_the_mid_foot_leg_grid_finds_a_foreleg_bent_at_its_two_lower_joints():
     np.testing.assert_allclose(found[:, foot, 0], 50.0, atol=0.5)
     np.testing.assert_allclose(found[:, top, 0], 0.0, atol=1e-3)
 
-def test_split_tail_search_finds_a_tail_pose_in_fewer_renders():
+@pytest.mark.parametrize("search_faces", [None, 2500])
+def test_split_tail_search_finds_a_tail_pose_in_fewer_renders(search_faces):
     """The target's tail is raised (base flexion), its tip bent the other way and the base
     turned sideways by 15 degrees, all on the search grids: the split search (the two flexions on one grid,
-    then the side angle) finds all three, scoring 53 poses a frame instead of the joint grid's 240."""
+    then the side angle) finds all three, scoring 53 poses a frame instead of the joint grid's 240; also
+    on a 2,500-face search mesh (the target rendered on the whole fit mesh; at 1,500 faces the tip was
+    lost: docs/experiments/2026-12-21-fit-search-mesh-race.md)."""
     import math
 
     import torch
@@ -352,7 +365,8 @@ def test_split_tail_search_finds_a_tail_pose_in_fewer_renders():
 
     assert poses(SPLIT_TAIL_BONE_SEARCH_GROUPS, ("tail", "tail_side")) == 53 and poses(BONE_SEARCH_GROUPS, ("tail",)) == 240
     resolution, frames = 64, 2
-    ctx, model = _side_view(FitConfig(rgb_weight=0.0, split_tail_search=True), resolution, frames)
+    ctx, model = _side_view(FitConfig(rgb_weight=0.0, split_tail_search=True, search_faces=search_faces), resolution, frames)
+    assert (ctx.search_faces is None) == (search_faces is None)
     with torch.no_grad():
         truth = model.to_angles(model.articulation.detach()).clone()
         truth[:, TAIL_BASE, 0] = math.radians(-30.0)
@@ -726,6 +740,25 @@ def _crossing_legs(frames):
     return angles
 
 
+def _crossing_legs_view(cfg: FitConfig, frames: int, resolution: int = 96):
+    """A side view (`_side_view`) lit from the near side and above, and its targets: the model posed with
+    `_crossing_legs`, rendered shaded (mask, distance transforms, colours). Returns (ctx, model, the raw
+    articulation of the truth [T, 20, 3], targets)."""
+    import torch
+
+    from ponymitsuba.train.fit import Targets, render_clip
+
+    ctx, model = _side_view(cfg, resolution, frames)
+    with torch.no_grad():
+        model.light_direction.copy_(torch.tensor([0.6, 0.5, 0.4]))
+        truth = model.to_raw(_crossing_legs(frames))
+        image = render_clip(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(truth)), resolution, True, seed=3, spp=32)
+    alpha = image[..., 3]
+    masks = _mask_targets(alpha)
+    targets = Targets(masks.masks, masks.dts, image[..., :3] / alpha.clamp(min=1e-3)[..., None] * masks.masks[..., None], resolution)
+    return ctx, model, truth, targets
+
+
 def test_the_shading_tells_a_leg_pair_from_its_exchange_and_choose_leg_sides_takes_the_right_side():
     """In a side view the legs of a pair exchanged cast nearly the same silhouette; where they
     cross, the shading differs. `choose_leg_sides` keeps, per frame, the side whose shading is
@@ -736,18 +769,11 @@ def test_the_shading_tells_a_leg_pair_from_its_exchange_and_choose_leg_sides_tak
     import torch
 
     from ponymitsuba.rig.skeleton import leg_bones
-    from ponymitsuba.train.fit import Targets, choose_leg_sides, mirrored_legs, render_clip, shading_costs
+    from ponymitsuba.train.fit import choose_leg_sides, mirrored_legs, shading_costs
     from ponymitsuba.train.fit.searches import LEG_PAIRS
 
-    resolution, frames = 96, 4
-    ctx, model = _side_view(FitConfig(), resolution, frames)
-    with torch.no_grad():
-        model.light_direction.copy_(torch.tensor([0.6, 0.5, 0.4]))  # from the near side, above
-        truth = model.to_raw(_crossing_legs(frames))
-        image = render_clip(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(truth)), resolution, True, seed=3, spp=32)
-    alpha = image[..., 3]
-    masks = _mask_targets(alpha)
-    targets = Targets(masks.masks, masks.dts, image[..., :3] / alpha.clamp(min=1e-3)[..., None] * masks.masks[..., None], resolution)
+    frames = 4
+    ctx, model, truth, targets = _crossing_legs_view(FitConfig(), frames)
     right, wrong = copy.deepcopy(model), copy.deepcopy(model)
     with torch.no_grad():
         right.articulation.copy_(truth)
@@ -842,6 +868,66 @@ def test_the_leg_side_test_fits_a_copy_per_pair_beside_the_winner_and_logs_its_c
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
 
 
+def test_leg_side_kind_cost_is_the_frames_search_cost_and_prefers_the_right_side():
+    """`leg_side_kind="cost"`: `shading_costs` is each frame's `frame_costs` (mask, distance transform,
+    RGB, tips) by the same render, and on a side view with crossing legs a pair exchanged costs more
+    than the right pose in the frames whose legs are apart."""
+    import copy
+
+    import torch
+
+    from ponymitsuba.train.fit import frame_costs, mirrored_legs, shading_costs
+
+    frames = 4
+    ctx, model, truth, targets = _crossing_legs_view(FitConfig(leg_side_kind="cost"), frames)
+    right, wrong = copy.deepcopy(model), copy.deepcopy(model)
+    with torch.no_grad():
+        right.articulation.copy_(truth)
+        wrong.articulation.copy_(mirrored_legs(truth, ("front", "back")))
+        right_cost, wrong_cost = shading_costs(ctx, right, targets, 5), shading_costs(ctx, wrong, targets, 5)
+        torch.testing.assert_close(right_cost, frame_costs(ctx, right, targets, 5, truth[None], spp=16)[0])
+    apart = [0, 1, 3]  # frame 2: the legs' swing 5 degrees apart, the two sides within the render's noise
+    assert (right_cost[apart] < wrong_cost[apart]).all(), (right_cost, wrong_cost)
+
+
+def test_leg_side_settle_pair_moves_the_exchanged_pair_alone(fitted, tmp_path, monkeypatch):
+    """`leg_side_settle="pair"`: each exchanged copy of the leg-side test fits its pair's six bones and
+    nothing else (the other bones, the root, the rig and the light stay the winner's, so both copies
+    agree on them), and its pair moves from where the exchange put it; with "all" every parameter
+    of a copy moves. A bad value is named."""
+    import torch
+
+    from ponymitsuba.rig.skeleton import NUM_BONES
+    from ponymitsuba.train.fit import mirrored_legs, searches
+    from ponymitsuba.train.fit.searches import pair_bones
+
+    root, mesh, _ = fitted
+    seen = {}
+    chosen = searches.choose_leg_sides
+
+    def keep(ctx, model, targets, seed, exchanged):
+        seen[ctx.cfg.leg_side_settle] = {pair: {k: v.detach().clone() for k, v in m.state_dict().items()} for pair, m in exchanged.items()}
+        return chosen(ctx, model, targets, seed, exchanged)
+
+    monkeypatch.setattr(searches, "choose_leg_sides", keep)
+    for settle in ("pair", "all"):
+        cfg = _tiny_schedule(hypotheses=1, coarse_steps=2, coarse_candidates=1, fine_steps=4, fine_race_steps=2, leg_side_steps=3, leg_side_settle=settle)
+        fit_clip(root / "clip", mesh, tmp_path / settle, cfg, show_progress=False)
+    front, back = seen["pair"]["front"], seen["pair"]["back"]
+    legs = pair_bones("front") + pair_bones("back")
+    others = [bone for bone in range(NUM_BONES) if bone not in legs]
+    torch.testing.assert_close(front["articulation"][:, others], back["articulation"][:, others])
+    for name in front:
+        if name != "articulation":
+            torch.testing.assert_close(front[name], back[name], msg=name)
+    start = mirrored_legs(back["articulation"], ("front",))[:, pair_bones("front")]  # the front copy's start: the winner's front pair exchanged
+    assert not torch.allclose(front["articulation"][:, pair_bones("front")], start)
+    front_all, back_all = seen["all"]["front"], seen["all"]["back"]
+    assert not torch.allclose(front_all["root_translation"], back_all["root_translation"])
+    with pytest.raises(InputError, match="leg_side_settle"):
+        FitConfig(leg_side_settle="legs").validate()
+
+
 def test_search_rgb_weight_weighs_the_shading_in_the_discrete_choices_alone():
     """`search_rgb_weight` scales the RGB term of `frame_costs` (and of `score`) and nothing else: the
     costs are linear in it by the same render, the gradient steps' `clip_loss` keeps `rgb_weight`,
@@ -852,17 +938,10 @@ def test_search_rgb_weight_weighs_the_shading_in_the_discrete_choices_alone():
 
     import torch
 
-    from ponymitsuba.train.fit import Targets, clip_loss, frame_costs, mirrored_legs, render_clip, score
+    from ponymitsuba.train.fit import clip_loss, frame_costs, mirrored_legs, score
 
-    resolution, frames = 96, 4
-    ctx, model = _side_view(FitConfig(), resolution, frames)
-    with torch.no_grad():
-        model.light_direction.copy_(torch.tensor([0.6, 0.5, 0.4]))
-        truth = model.to_raw(_crossing_legs(frames))
-        image = render_clip(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(truth)), resolution, True, seed=3, spp=32)
-    alpha = image[..., 3]
-    masks = _mask_targets(alpha)
-    targets = Targets(masks.masks, masks.dts, image[..., :3] / alpha.clamp(min=1e-3)[..., None] * masks.masks[..., None], resolution)
+    frames = 4
+    ctx, model, truth, targets = _crossing_legs_view(FitConfig(), frames)
     candidates = torch.stack([truth, mirrored_legs(truth, ("front",)), mirrored_legs(truth, ("back",))])  # [3, T, 20, 3]
     costs = {}
     with torch.no_grad():

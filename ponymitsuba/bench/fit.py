@@ -98,7 +98,8 @@ class FitBenchConfig:
     `FitConfig` is reused, so an interrupted benchmark resumes at the clip it was fitting."""
 
 
-def _clip(name: str) -> BenchClip:
+def bench_clip(name: str) -> BenchClip:
+    """The clip of `CLIPS` named `name` (an `InputError` naming the clips otherwise)."""
     for clip in CLIPS:
         if clip.name == name:
             return clip
@@ -207,7 +208,7 @@ def run(cfg: FitBenchConfig, out: str | Path, progress=None, show_progress: bool
 
     out = Path(out)
     cache = Path(cfg.cache) if cfg.cache else out / "clips"
-    clips = [_clip(name) for name in cfg.clips]
+    clips = [bench_clip(name) for name in cfg.clips]
     if not clips:
         raise InputError("bench fit: no clips")
     fit_cfg = apply_overrides(FitConfig(), cfg.fit_set)

@@ -55,10 +55,12 @@ from ponymitsuba.train.fit.model import ClipModel, depth_flipped_root, initial_a
 from ponymitsuba.train.fit.objective import clip_loss, frame_costs, image_terms, render_clip, score
 from ponymitsuba.train.fit.outputs import full_frame_overlay, write_outputs
 from ponymitsuba.train.fit.schedule import (
+    FitInputs,
     Optimiser,
     SeedStream,
     crop_fov,
     fit_clip,
+    fit_inputs,
     fit_once,
     prepare_fit_instance,
     run_length,
@@ -88,8 +90,8 @@ from ponymitsuba.train.fit.searches import (
 
 __all__ = [
     "BONE_SEARCH_GROUPS", "LEG_SWAPS", "PROPAGATED_PARTS", "SPLIT_TAIL_BONE_SEARCH_GROUPS", "TAIL_BONE", "TAIL_ROOT_OFFSETS",
-    "ClipModel", "FitConfig", "FitContext", "Optimiser", "SeedStream", "Targets",
-    "bone_search_groups", "choose_leg_sides", "clip_loss", "clip_targets", "crop_fov", "depth_flipped_root", "fit_clip", "fit_once", "frame_costs",
+    "ClipModel", "FitConfig", "FitContext", "FitInputs", "Optimiser", "SeedStream", "Targets",
+    "bone_search_groups", "choose_leg_sides", "clip_loss", "clip_targets", "crop_fov", "depth_flipped_root", "fit_clip", "fit_inputs", "fit_once", "frame_costs",
     "full_frame_overlay", "image_terms", "initial_albedo", "library_motions", "mirrored_legs", "pose_library",
     "prepare_fit_instance", "propagate_parts", "render_clip", "run_length", "run_seed", "score", "search_bones",
     "search_tail_root", "search_widths", "shading_costs", "smooth_choice", "stage_params", "swap_legs_where_better", "write_outputs",

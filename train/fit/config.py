@@ -11,6 +11,9 @@ from ponymitsuba.errors import InputError
 from ponymitsuba.scenes.pbr import PbrOptions
 
 SHADINGS = ("shading", "pbr")
+LEG_SIDE_COST = ("cost",)
+"""`FitConfig.leg_side_kind` beside the image distances: the frames' whole search cost."""
+LEG_SIDE_SETTLES = ("all", "pair")
 STRAND_MAX_ANGLE_DEG = 150.0
 """The tail bone's flexion range of a fit that binds a hanging tail's strand (`FitConfig.tail_max_angle_deg` None)."""
 
@@ -73,16 +76,23 @@ class FitConfig:
     unless the image pays for the jump. 0: each frame chooses its own exchange."""
     leg_side_steps: int = 0
     """At the end of the schedule, test the other side of each leg pair: the finished fit with its
-    front (then its back) legs exchanged in every frame (`mirrored_legs`) is fitted this many fine
-    steps while the fit makes as many more of its own, and each frame then keeps the side whose
+    front (then its back) legs exchanged in every frame (`mirrored_legs`) is fitted this many steps
+    (`leg_side_settle`) while the fit makes as many more fine steps of its own, and each frame then keeps the side whose
     render matches the frame's shading better (`leg_side_kind`), chosen over the clip with
     `leg_side_switch_cost` per change of side (`searches.choose_leg_sides`); the fit then makes this
     many steps again. The two sides cast nearly the same silhouette; where the legs cross, the near
     leg's edges over the far one are in the shading, and the exchanged start needs these steps to
     settle before it can be compared. Costs (pairs + 2) x this many fine steps. 0: off."""
     leg_side_kind: str = "ssim"
-    """The image distance (`losses.image_loss` kind, linear colours, on the solid overlap of the
-    render and the frame) by which `leg_side_steps` compares the sides."""
+    """How `leg_side_steps` compares the sides per frame: an image distance (a `losses.image_loss` kind,
+    linear colours, on the solid overlap of the render and the frame), or "cost": the frame's whole cost
+    as the searches score it (`objective.frame_costs`: mask, distance transform, RGB at
+    `choice_rgb_weight`, tips), which also sees where a settled side's silhouette is worse."""
+    leg_side_settle: str = "all"
+    """What the exchanged copies of `leg_side_steps` fit while they settle: "all", every parameter at
+    `fine_lr` (the copy of the winner as it is); "pair", the exchanged pair's six bones alone at `lr`
+    (times `articulation_lr_scale`), the rest of the pose, the rig and the light held, so that the
+    sides differ by the pair alone and its legs can travel to their silhouettes in the steps given."""
     leg_side_switch_cost: float = 0.05
     """What a change of side between two frames costs when `leg_side_steps` chooses the sides over
     the clip, in `leg_side_kind`'s units: a side that one frame's shading prefers by less stays
@@ -262,8 +272,10 @@ class FitConfig:
             raise InputError(f"fit: leg_side_switch_cost must be >= 0, got {self.leg_side_switch_cost}")
         from ponymitsuba.losses import IMAGE_LOSS_KINDS
 
-        if self.leg_side_kind not in IMAGE_LOSS_KINDS:
-            raise InputError(f"fit: leg_side_kind must be one of {IMAGE_LOSS_KINDS}, got {self.leg_side_kind!r}")
+        if self.leg_side_kind not in IMAGE_LOSS_KINDS + LEG_SIDE_COST:
+            raise InputError(f"fit: leg_side_kind must be one of {IMAGE_LOSS_KINDS + LEG_SIDE_COST}, got {self.leg_side_kind!r}")
+        if self.leg_side_settle not in LEG_SIDE_SETTLES:
+            raise InputError(f"fit: leg_side_settle must be one of {LEG_SIDE_SETTLES}, got {self.leg_side_settle!r}")
         if int(self.library_motions) < 1:
             raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
         if self.search_faces is not None and int(self.search_faces) < 100:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from enum import IntEnum
 from functools import partial
 from pathlib import Path
@@ -84,6 +84,18 @@ class Optimiser:
                 self.bar.update(1)
         # The last few steps' mean: one step's loss is noisy (sampled silhouettes).
         return float(np.mean(losses[-5:])) if losses else math.inf
+
+    def settle_bones(self, model: ClipModel, bones: list[int], steps: int) -> None:
+        """`steps` Adam steps (`lr` times `articulation_lr_scale`, the fine size, every term) on the
+        articulation of `bones` alone, every other parameter held."""
+        cfg = self.ctx.cfg
+        held = torch.zeros_like(model.articulation)
+        held[:, bones] = 1.0
+        hook = model.articulation.register_hook(lambda grad: grad * held)
+        try:
+            self.run(model, torch.optim.Adam([model.articulation], lr=cfg.lr * cfg.articulation_lr_scale), steps, self.ctx.fine, True, self.ctx.shade)
+        finally:
+            hook.remove()
 
 
 def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig, lr: float | None = None) -> list[dict]:
@@ -191,13 +203,14 @@ class _Run:
         headings.sort(key=lambda item: item[0])
         return headings
 
-    def finalists(self, headings) -> list[ClipModel]:
+    def finalists(self, headings) -> list[tuple[int | None, ClipModel]]:
         """The best headings and their depth-flipped twins, each from its best library motions,
-        fitted briefly with articulation and shading; the lowest-loss ones."""
+        fitted briefly with articulation and shading; the lowest-loss ones, each with its index in
+        the log's `candidates` (None: no candidates stage)."""
         cfg, ctx, shade = self.cfg, self.ctx, self.ctx.shade
         keep, _, finalist_count = search_widths(cfg)
         if cfg.candidates <= 0:
-            return [headings[0][2]]
+            return [(None, headings[0][2])]
         tried = []
         for _, h, heading in headings[:keep]:
             for flipped in (False, True):
@@ -217,7 +230,7 @@ class _Run:
                     self.clock.lap("candidates")
                     self.log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "motion": len(self.log["library_poses"]) - 1, "loss": loss})
                     tried.append((loss, len(tried), candidate))
-        return [candidate for _, _, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
+        return [(index, candidate) for _, index, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
 
     def model_from(self, state: dict) -> ClipModel:
         """A new model with the state `state` (a `ClipModel.state_dict()`): a finalist rerun from the first
@@ -255,7 +268,10 @@ class _Run:
             other = self.model_from(model.state_dict())
             with torch.no_grad():
                 other.articulation.copy_(searches.mirrored_legs(model.articulation.detach(), (pair,)))
-            self.steps.run(other, stage_params(other, True, ctx.shade, cfg, lr=cfg.fine_lr), steps, ctx.fine, True, ctx.shade)
+            if cfg.leg_side_settle == "pair":
+                self.steps.settle_bones(other, searches.pair_bones(pair), steps)
+            else:
+                self.steps.run(other, stage_params(other, True, ctx.shade, cfg, lr=cfg.fine_lr), steps, ctx.fine, True, ctx.shade)
             exchanged[pair] = other
         self.clock.lap("leg_sides")
         fine.step(steps)
@@ -282,9 +298,9 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     raced_whole = cfg.races_whole_fine_stage
     finalists = run.finalists(run.headings())
     reruns = finalist_reruns(cfg)
-    first = {name: value.detach().clone() for name, value in finalists[0].state_dict().items()} if reruns else None
+    first = {name: value.detach().clone() for name, value in finalists[0][1].state_dict().items()} if reruns else None
     for rank in range(len(finalists) + reruns):
-        candidate = finalists[rank] if rank < len(finalists) else run.model_from(first)
+        index, candidate = finalists[rank] if rank < len(finalists) else (finalists[0][0], run.model_from(first))
         moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": []}
         run.coarse(candidate, moves)
         fine = FineStage(run, candidate)
@@ -294,7 +310,7 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
                 run.polish(candidate, moves)
         loss = score(ctx, candidate, run_seed(cfg, SeedStream.FINALIST_SCORE))  # every finalist by the same render
         finished.append((loss, rank, candidate, moves, fine))
-        run.log["finalists"].append({"candidate_rank": rank if rank < len(finalists) else 0, "rerun": rank >= len(finalists),
+        run.log["finalists"].append({"candidate_rank": rank if rank < len(finalists) else 0, "candidate": index, "rerun": rank >= len(finalists),
                                      "loss": loss, "fine_steps": fine.steps})
     _, chosen, model, moves, fine = min(finished, key=lambda item: item[:2])
     if not raced_whole:  # the winner of the race (or, with finish_finalists off, of the coarse stage) goes on
@@ -339,17 +355,24 @@ def prepare_fit_instance(mesh: str, cfg: FitConfig):
     return instance, proportions
 
 
-def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None = None, show_progress: bool = True) -> dict:
-    """Fit the clip in `data` with the instance `mesh` (a path or 'builtin[:SEED]'); returns the metrics."""
-    from ponymitsuba.data.clips import ClipDataConfig, load_sequence
-    from ponymitsuba.dataset.jobs import progress_bar
-    from ponymitsuba.scenes.camera import Camera
-    from ponymitsuba.train.fit.outputs import write_outputs
+@dataclass
+class FitInputs:
+    """What a fit of one clip works from: its context, and the clip's frames as loaded (for the outputs)."""
 
-    cfg = cfg or FitConfig()
-    cfg.validate()
-    torch.manual_seed(cfg.seed)  # (each run of the schedule seeds again with its own)
-    out = Path(out)
+    ctx: FitContext
+    sequence: object
+    """The clip (`data.clips.load_sequence`)."""
+    indices: list[int]
+    """The frames fitted (the first `FitConfig.frames`)."""
+    frames: list
+    """Those frames (`sequence.frame(i)`)."""
+
+
+def fit_inputs(data: str | Path, mesh: str, cfg: FitConfig) -> FitInputs:
+    """Load the clip in `data` and prepare the instance `mesh` (a path or 'builtin[:SEED]') for a fit with `cfg`."""
+    from ponymitsuba.data.clips import ClipDataConfig, load_sequence
+    from ponymitsuba.scenes.camera import Camera
+
     sequence = load_sequence(data, ClipDataConfig(resolution=cfg.resolution))
     indices = list(range(len(sequence)))[: cfg.frames]
     if not indices:
@@ -359,6 +382,20 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
     fov = crop_fov(cfg.frame_fov_deg, frames)
     world_to_camera = Camera(width=cfg.resolution, height=cfg.resolution).world_to_camera  # the same at every size
     ctx = FitContext(cfg, instance, fov, proportions, clip_targets(frames, cfg.resolution), clip_targets(frames, cfg.coarse_resolution), world_to_camera)
+    return FitInputs(ctx, sequence, indices, frames)
+
+
+def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None = None, show_progress: bool = True) -> dict:
+    """Fit the clip in `data` with the instance `mesh` (a path or 'builtin[:SEED]'); returns the metrics."""
+    from ponymitsuba.dataset.jobs import progress_bar
+    from ponymitsuba.train.fit.outputs import write_outputs
+
+    cfg = cfg or FitConfig()
+    cfg.validate()
+    torch.manual_seed(cfg.seed)  # (each run of the schedule seeds again with its own)
+    out = Path(out)
+    inputs = fit_inputs(data, mesh, cfg)
+    ctx = inputs.ctx
     started = time.perf_counter()
     runs, log_restarts = [], []
     with progress_bar(run_length(cfg) * cfg.restarts, "fit", disable=not show_progress, unit="step") as bar:
@@ -373,4 +410,4 @@ def fit_clip(data: str | Path, mesh: str, out: str | Path, cfg: FitConfig | None
     with torch.no_grad():
         _, image = clip_loss(ctx, model, ctx.fine, True, ctx.shade, run_seed(cfg, SeedStream.FINAL_RENDER))
     seconds = time.perf_counter() - started
-    return write_outputs(out, data, ctx, sequence, indices, frames, model, image, seconds, log)
+    return write_outputs(out, data, ctx, inputs.sequence, inputs.indices, inputs.frames, model, image, seconds, log)

@@ -36,6 +36,13 @@ from ponymitsuba.train.fit.objective import frame_costs
 
 LEG_PAIRS = {"front": (FRONT_LEFT, FRONT_RIGHT), "back": (BACK_LEFT, BACK_RIGHT)}
 """The left and right leg (indices into `LEG_NAMES`) of each pair that `mirrored_legs` exchanges."""
+
+
+def pair_bones(pair: str) -> list[int]:
+    """The six bones (indices) of the left and right leg of `LEG_PAIRS[pair]`."""
+    return [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
+
+
 LEG_SWAPS: tuple[tuple[str, ...], ...] = ((), ("front",), ("back",), ("front", "back"))
 """The exchanges `swap_legs_where_better` tries per frame (the first: none)."""
 
@@ -80,10 +87,13 @@ _SIDE_SPP = 16  # the sides differ by a few edge pixels: a smooth image, not a q
 
 def shading_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int) -> torch.Tensor:
     """[T] per frame, how far the model's shaded render is from the frame's colours: `losses.image_loss`
-    of kind `FitConfig.leg_side_kind` (linear colours) on the solid overlap of render and target."""
+    of kind `FitConfig.leg_side_kind` (linear colours) on the solid overlap of render and target; kind
+    "cost": the frame's whole search cost (`frame_costs`)."""
     from ponymitsuba.losses import ImageLossSettings
     from ponymitsuba.train.fit.objective import colour_distance, render_clip
 
+    if ctx.cfg.leg_side_kind == "cost":
+        return frame_costs(ctx, model, targets, seed, model.articulation.detach()[None], spp=_SIDE_SPP)[0]
     image = render_clip(ctx, model, model.vertices(ctx.rest), targets.resolution, True, seed, spp=_SIDE_SPP)  # [T, R, R, 4]
     settings = ImageLossSettings(kind=ctx.cfg.leg_side_kind, space="linear", region="mask", normalise="region")
     return colour_distance(image, targets, settings)
@@ -115,7 +125,7 @@ def choose_leg_sides(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
         needed = ctx.cfg.leg_side_significance * math.sqrt(int(taken.sum()) * float(spread))
         if gain <= needed:  # (nothing taken: gain 0, needed 0)
             choice = torch.zeros_like(choice)
-        bones = [bone for leg in LEG_PAIRS[pair] for bone in leg_bones(leg)]
+        bones = pair_bones(pair)
         frames_taken = choice.nonzero().flatten()
         for bone in bones:
             model.articulation[frames_taken, bone] = other.articulation[frames_taken, bone]
