@@ -34,14 +34,14 @@ class FitConfig:
     fit_faces: int | None = 5000
     """Decimate a larger instance mesh to about this many faces for fitting (the input mesh is
     still the one posed and written); None fits the cleaned mesh as it is."""
-    search_faces: int | None = None
+    search_faces: int | None = 2500
     """Score the discrete moves' candidates (gait library, leg exchanges, grid and tail-pivot
     searches, propagation: `frame_costs`) on the fit mesh decimated to about this many faces,
     keeping a subset of its vertices, so that each candidate's scene builds faster (Mitsuba
     rebuilds the whole batch scene, about 1 us a triangle, for every chunk of candidates); the
     Adam stages, the finalists' scores and the outputs use the whole fit mesh. None: the fit mesh.
-    At 1,500 faces the searches take 0.6-0.7 of their time, but the built-in animal's tail tip
-    is lost in the grid search (docs/experiments/2026-12-21-fit-search-mesh-race.md)."""
+    At 1,500 faces the built-in animal's thin tail loses its tip and the grid search poses the
+    tail wrong; 2,500 keeps it (docs/experiments/2026-12-23-fit-search-faces-2500.md)."""
     hypotheses: int = 8
     """Initial yaws tried, evenly spaced over 360 degrees."""
     hypothesis_steps: int = 20
