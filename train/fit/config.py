@@ -39,7 +39,8 @@ class FitConfig:
     searches, propagation: `frame_costs`) on the fit mesh decimated to about this many faces,
     keeping a subset of its vertices, so that each candidate's scene builds faster (Mitsuba
     rebuilds the whole batch scene, about 1 us a triangle, for every chunk of candidates); the
-    Adam stages, the finalists' scores and the outputs use the whole fit mesh. None: the fit mesh.
+    Adam stages, the finalists' scores and the outputs use the whole fit mesh. None (`--set
+    search_faces=null`): the fit mesh.
     At 1,500 faces the built-in animal's thin tail loses its tip and the grid search poses the
     tail wrong; 2,500 keeps it (docs/experiments/2026-12-23-fit-search-faces-2500.md)."""
     hypotheses: int = 8
