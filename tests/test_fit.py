@@ -967,6 +967,52 @@ def test_search_rgb_weight_weighs_the_shading_in_the_discrete_choices_alone():
     assert score(ctx, posed, 7) > default_score  # the finalists' score weighs the shading as the searches do
 
 
+def test_the_rgb_weight_is_calibrated_to_the_clips_colour_residual():
+    """`rgb_level`: the weight is `rgb_level` / residual within [`rgb_weight`, `rgb_max_weight`] (hand-computed
+    cases), None or a mask-only fit keep `rgb_weight`."""
+    cfg = FitConfig(rgb_level=0.1, rgb_weight=1.0, rgb_max_weight=10.0)
+    assert cfg.calibrated_rgb_weight(0.02) == pytest.approx(5.0)
+    assert cfg.calibrated_rgb_weight(0.2) == 1.0  # a residual the model cannot explain: never below rgb_weight
+    assert cfg.calibrated_rgb_weight(0.001) == 10.0 and cfg.calibrated_rgb_weight(0.0) == 10.0
+    assert FitConfig(rgb_level=None, rgb_weight=2.0).calibrated_rgb_weight(0.001) == 2.0
+    assert FitConfig(rgb_weight=0.0, rgb_max_weight=0.0).calibrated_rgb_weight(0.001) == 0.0
+    for bad, message in (({"rgb_level": 0.0}, "rgb_level"), ({"rgb_level": float("nan")}, "rgb_level"), ({"rgb_weight": 3.0, "rgb_max_weight": 2.0}, "rgb_max_weight")):
+        with pytest.raises(InputError, match=message):
+            FitConfig(**bad).validate()
+
+
+def test_the_calibrated_rgb_weight_drives_every_loss_after_the_candidates(fitted, tmp_path, monkeypatch):
+    """The headings and candidates run at `rgb_weight`; the calibration then measures the best candidate's RGB
+    distance (`objective.rgb_distance`, logged) and every later step, search and score weighs the RGB term by
+    the calibrated weight."""
+    from ponymitsuba.train.fit import objective, schedule
+
+    root, mesh, _ = fitted
+    weights, measured = [], []
+    clip_loss, distance = objective.clip_loss, objective.rgb_distance
+
+    def recording_loss(ctx, model, targets, articulate, shade, seed, rgb_weight=None):
+        weights.append((shade, ctx.cfg.rgb_weight if rgb_weight is None else rgb_weight))
+        return clip_loss(ctx, model, targets, articulate, shade, seed, rgb_weight)
+
+    def recording_distance(ctx, model, seed, spp=8):
+        measured.append(distance(ctx, model, seed, spp))
+        return measured[-1]
+
+    monkeypatch.setattr(schedule, "clip_loss", recording_loss)
+    monkeypatch.setattr(objective, "clip_loss", recording_loss)
+    monkeypatch.setattr(schedule, "rgb_distance", recording_distance)
+    cfg = _tiny_schedule(fine_steps=2, rgb_level=1.0, rgb_max_weight=1e6)  # a level far above the residual: the weight is 1 / residual
+    log = fit_clip(root / "clip", mesh, tmp_path / "calibrated", cfg, show_progress=False)["search"]
+    assert len(measured) == 1 and 0 < measured[0] < 1
+    assert log["rgb_weight"] == {"residual": measured[0], "weight": pytest.approx(1.0 / measured[0])}
+    before = 2 * 2 + 2 * 2  # the headings' steps (no shading) and the candidates' (rgb_weight 1)
+    assert [w for shade, w in weights[:before] if shade] == [1.0] * 4
+    # the finalists' coarse and fine steps and scores, then the restarts' score and the written render at rgb_weight
+    assert all(w == pytest.approx(1.0 / measured[0]) for _, w in weights[before:-2]) and len(weights) > before + 2 * 4
+    assert [w for _, w in weights[-2:]] == [1.0, 1.0]
+
+
 @pytest.mark.parametrize("settings, message", [({"search_rgb_weight": float("nan")}, "search_rgb_weight"), ({"search_rgb_weight": -1.0}, "search_rgb_weight"),
                                                ({"rgb_weight": 0.0, "search_rgb_weight": 3.0}, "needs rgb_weight"), ({"rgb_weight": float("inf")}, "rgb_weight")])
 def test_bad_rgb_weights_are_refused(settings, message):

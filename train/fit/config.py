@@ -174,6 +174,20 @@ class FitConfig:
     rgb_weight: float = 1.0
     """Weight of the RGB loss, by default L1 on the intersection of the eroded masks (0: mask-only fit, no light
     or albedo)."""
+    rgb_level: float | None = 0.15
+    """Calibrate the RGB loss's weight to the clip: after the candidates stage the fit renders its best
+    candidate once at the fine size, measures its RGB distance r (the mean over the frames of the RGB loss,
+    unweighted) and from then on weighs the RGB loss by `rgb_level` / r, kept within [`rgb_weight`,
+    `rgb_max_weight`] (metrics.json's `search.rgb_weight`): the weight of a Laplace likelihood of the
+    colours whose scale is the clip's own residual. Where the shading model explains the frames (clips
+    rendered by Lambertian shading: r 0.017-0.022) the shading, which tells the leg in front from the one
+    behind where a pair crosses, weighs 7-9 times more; where it cannot (real footage, a coat that one
+    albedo does not explain: r 0.10-0.11) the weight stays within 1.5 of `rgb_weight`, and the silhouettes
+    are not bent towards colours the model cannot make (docs/experiments/2026-12-24-fit-rgb-level.md).
+    Each restart calibrates its own run; the restarts are compared at `rgb_weight`. None: `rgb_weight`
+    throughout."""
+    rgb_max_weight: float = 10.0
+    """The most the calibration (`rgb_level`) may raise the RGB loss's weight to."""
     search_rgb_weight: float | None = None
     """Weight of the RGB loss in the scores of the fit's discrete choices alone: the searches' per-frame costs
     (`objective.frame_costs`: poses, bone grids, leg exchanges, propagation) and the finalists' and restarts'
@@ -258,6 +272,10 @@ class FitConfig:
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
         if not (self.rgb_weight >= 0 and math.isfinite(self.rgb_weight)):
             raise InputError(f"fit: rgb_weight must be >= 0, got {self.rgb_weight}")
+        if self.rgb_level is not None and not (self.rgb_level > 0 and math.isfinite(self.rgb_level)):
+            raise InputError(f"fit: rgb_level must be None or positive, got {self.rgb_level}")
+        if not (self.rgb_max_weight >= self.rgb_weight and math.isfinite(self.rgb_max_weight)):
+            raise InputError(f"fit: rgb_max_weight must be at least rgb_weight ({self.rgb_weight}), got {self.rgb_max_weight}")
         if self.search_rgb_weight is not None:
             if not (self.search_rgb_weight >= 0 and math.isfinite(self.search_rgb_weight)):
                 raise InputError(f"fit: search_rgb_weight must be None or >= 0, got {self.search_rgb_weight}")
@@ -312,6 +330,13 @@ class FitConfig:
     def fits_roughness(self) -> bool:
         """Whether the principled BSDF's roughness is a fitted parameter (shading "pbr", bsdf "principled")."""
         return self.shading == "pbr" and self.pbr.bsdf == "principled"
+
+    def calibrated_rgb_weight(self, residual: float) -> float:
+        """The RGB loss's weight for a clip whose best candidate's RGB distance is `residual` (`rgb_level`)."""
+        if self.rgb_level is None or self.rgb_weight <= 0:
+            return self.rgb_weight
+        level = self.rgb_level / residual if residual > 0 else math.inf
+        return float(min(self.rgb_max_weight, max(self.rgb_weight, level)))
 
     def image_loss_settings(self):
         """The RGB loss's `losses.ImageLossSettings` (raises `InputError` naming an unknown kind, space or region)."""

@@ -99,6 +99,14 @@ def score(ctx: FitContext, model: ClipModel, seed: int) -> float:
     return float(clip_loss(ctx, model, ctx.fine, True, ctx.shade, seed, ctx.cfg.choice_rgb_weight)[0])
 
 
+@torch.no_grad()
+def rgb_distance(ctx: FitContext, model: ClipModel, seed: int, spp: int = 8) -> float:
+    """The RGB loss of `model` (unweighted, the mean over the frames) against the fine targets, by one render with `seed`."""
+    vertices = model.vertices(ctx.rest)
+    image = render_clip(ctx, model, vertices, ctx.fine.resolution, True, seed, spp=spp)
+    return float(colour_distance(image, ctx.fine, ctx.cfg.image_loss_settings()).mean())
+
+
 def frame_costs(ctx: FitContext, model: ClipModel, targets: Targets, seed: int, candidates: torch.Tensor, chunk: int = 8, spp: int = 4) -> torch.Tensor:
     """Image loss [C, T] (with the tip term, `FitConfig.tip_weight`, and the RGB term weighted by
     `FitConfig.choice_rgb_weight`) of every frame of the clip posed with each raw articulation of

@@ -4,6 +4,7 @@ and writes the outputs."""
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, replace
@@ -21,7 +22,7 @@ from ponymitsuba.train.fit import searches
 from ponymitsuba.train.fit.config import FitConfig
 from ponymitsuba.train.fit.context import FitContext, Targets, clip_targets
 from ponymitsuba.train.fit.model import ClipModel, depth_flipped_root, initial_albedo
-from ponymitsuba.train.fit.objective import clip_loss, score
+from ponymitsuba.train.fit.objective import clip_loss, rgb_distance, score
 
 
 class SeedStream(IntEnum):
@@ -41,6 +42,7 @@ class SeedStream(IntEnum):
     POLISH_BONE_SEARCH = 19
     PROPAGATE = 23
     LEG_SIDES = 29
+    RGB_CALIBRATION = 31
     RESTART_SCORE = 23  # an alias of PROPAGATE (see the class docstring)
 
 
@@ -232,6 +234,20 @@ class _Run:
                     tried.append((loss, len(tried), candidate))
         return [(index, candidate) for _, index, candidate in sorted(tried, key=lambda item: item[:2])[:finalist_count]]
 
+    def calibrate_rgb(self, model: ClipModel) -> None:
+        """Weigh the RGB loss of the rest of the run by the clip's own colour residual (`FitConfig.rgb_level`),
+        measured on `model` (the best candidate); the log's `rgb_weight` says what was measured and chosen."""
+        cfg = self.cfg
+        if cfg.rgb_level is None or not self.ctx.shade:
+            return
+        residual = rgb_distance(self.ctx, model, run_seed(cfg, SeedStream.RGB_CALIBRATION))
+        weight = cfg.calibrated_rgb_weight(residual)
+        self.log["rgb_weight"] = {"residual": residual, "weight": weight}
+        self.ctx = copy.copy(self.ctx)  # the same targets and meshes (`replace` would build the search mesh again)
+        self.ctx.cfg = self.cfg = replace(cfg, rgb_weight=weight, rgb_level=None)
+        self.steps.ctx = self.ctx
+        self.clock.lap("candidates")
+
     def model_from(self, state: dict) -> ClipModel:
         """A new model with the state `state` (a `ClipModel.state_dict()`): a finalist rerun from the first
         finalist's start, a copy of the winner for the leg-side test."""
@@ -297,6 +313,8 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     finished = []
     raced_whole = cfg.races_whole_fine_stage
     finalists = run.finalists(run.headings())
+    run.calibrate_rgb(finalists[0][1])
+    cfg = run.cfg
     reruns = finalist_reruns(cfg)
     first = {name: value.detach().clone() for name, value in finalists[0][1].state_dict().items()} if reruns else None
     for rank in range(len(finalists) + reruns):
@@ -308,7 +326,7 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
             fine.step(race_steps(cfg))
             if raced_whole:
                 run.polish(candidate, moves)
-        loss = score(ctx, candidate, run_seed(cfg, SeedStream.FINALIST_SCORE))  # every finalist by the same render
+        loss = score(run.ctx, candidate, run_seed(cfg, SeedStream.FINALIST_SCORE))  # every finalist by the same render
         finished.append((loss, rank, candidate, moves, fine))
         run.log["finalists"].append({"candidate_rank": rank if rank < len(finalists) else 0, "candidate": index, "rerun": rank >= len(finalists),
                                      "loss": loss, "fine_steps": fine.steps})
