@@ -118,6 +118,10 @@ def test_a_fit_config_field_added_since_at_its_default_still_matches():
     del older["fit_config"]["fine_race_steps"]
     assert not bench_fit._same_fit(older, wanted)
     assert bench_fit._same_fit(older, {**wanted, "fit_config": {**wanted["fit_config"], "fine_race_steps": 0}})
+    uncalibrated = json.loads(json.dumps(wanted))
+    del uncalibrated["fit_config"]["rgb_level"]  # fitted before the RGB weight was calibrated: at rgb_weight throughout
+    assert not bench_fit._same_fit(uncalibrated, wanted)
+    assert bench_fit._same_fit(uncalibrated, {**wanted, "fit_config": {**wanted["fit_config"], "rgb_level": None}})
     assert not bench_fit._same_fit({**older, "frames": 5}, wanted)
     removed = json.loads(json.dumps(older))
     removed["fit_config"]["a_removed_move"] = True

@@ -145,6 +145,8 @@ def clip_scores(fit_dir: Path, clip_dir: Path) -> dict:
     keypoints = fit_keypoints(fit_dir, clip_dir)
     metrics = json.loads((fit_dir / "metrics.json").read_text())
     row = {"mask_iou": scores["mask_iou"], "seconds": float(metrics["seconds"]), "phase_seconds": metrics["search"]["seconds"]}
+    if "rgb_weight" in metrics["search"]:  # the RGB loss's weight as `FitConfig.rgb_level` calibrated it
+        row["rgb_weight"] = metrics["search"]["rgb_weight"]["weight"]
     if keypoints is not None:
         predicted, target, visible, boxes = (keypoints[k] for k in ("predicted", "target", "visible", "boxes"))
         every = np.ones_like(visible)
@@ -249,7 +251,7 @@ BENCH_MARKER = "bench_fit.json"
 """Written into a clip's fit folder once its fit has finished: what it was fitted from (the resume check)."""
 
 
-BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False}
+BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False, "rgb_level": None}
 """`FitConfig` fields whose default is not what the fit did before the field existed: the value that did."""
 
 
@@ -285,17 +287,17 @@ def _cell(value) -> str:
 
 def markdown_table(report: dict) -> str:
     """The per-clip rows and the summary as a Markdown table (phase seconds in the last column)."""
-    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase | front / back pair exchanged |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase | front / back pair exchanged | RGB weight |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     seeded = len({row["clip"] for row in report["rows"]}) < len(report["rows"])
     for row in report["rows"]:
         phases = ", ".join(f"{k} {v:.0f}" for k, v in row["phase_seconds"].items())
         name = f"{row['clip']} (seed {row['fit_seed']})" if seeded else row["clip"]
         pairs = " / ".join(row["pair_swaps"].get(k, "-") for k in ("front", "back")) if "pair_swaps" in row else "-"
-        lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} | {pairs} |")
+        lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} | {pairs} | {_cell(row.get('rgb_weight'))} |")
     for stat in ("min", "mean") + (("spread",) if seeded else ()):
         cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in SUMMARISED]
-        lines.append(f"| **{stat}** | " + " | ".join(cells) + " | | |")
+        lines.append(f"| **{stat}** | " + " | ".join(cells) + " | | | |")
     return "\n".join(lines)
 
 
