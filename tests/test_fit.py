@@ -975,8 +975,9 @@ def test_the_rgb_weight_is_calibrated_to_the_clips_colour_residual():
     assert cfg.calibrated_rgb_weight(0.2) == 1.0  # a residual the model cannot explain: never below rgb_weight
     assert cfg.calibrated_rgb_weight(0.001) == 10.0 and cfg.calibrated_rgb_weight(0.0) == 10.0
     assert FitConfig(rgb_level=None, rgb_weight=2.0).calibrated_rgb_weight(0.001) == 2.0
-    assert FitConfig(rgb_weight=0.0, rgb_max_weight=0.0).calibrated_rgb_weight(0.001) == 0.0
-    for bad, message in (({"rgb_level": 0.0}, "rgb_level"), ({"rgb_level": float("nan")}, "rgb_level"), ({"rgb_weight": 3.0, "rgb_max_weight": 2.0}, "rgb_max_weight")):
+    assert FitConfig(rgb_weight=0.0).calibrated_rgb_weight(0.001) == 0.0  # a mask-only fit stays one
+    assert FitConfig(rgb_weight=12.0).calibrated_rgb_weight(0.001) == 12.0  # a weight set above the cap is kept
+    for bad, message in (({"rgb_level": 0.0}, "rgb_level"), ({"rgb_level": float("nan")}, "rgb_level"), ({"rgb_max_weight": -1.0}, "rgb_max_weight")):
         with pytest.raises(InputError, match=message):
             FitConfig(**bad).validate()
 

@@ -187,7 +187,7 @@ class FitConfig:
     Each restart calibrates its own run; the restarts are compared at `rgb_weight`. None: `rgb_weight`
     throughout."""
     rgb_max_weight: float = 10.0
-    """The most the calibration (`rgb_level`) may raise the RGB loss's weight to."""
+    """The most the calibration (`rgb_level`) may raise the RGB loss's weight to (a larger `rgb_weight` is kept as it is)."""
     search_rgb_weight: float | None = None
     """Weight of the RGB loss in the scores of the fit's discrete choices alone: the searches' per-frame costs
     (`objective.frame_costs`: poses, bone grids, leg exchanges, propagation) and the finalists' and restarts'
@@ -274,8 +274,8 @@ class FitConfig:
             raise InputError(f"fit: rgb_weight must be >= 0, got {self.rgb_weight}")
         if self.rgb_level is not None and not (self.rgb_level > 0 and math.isfinite(self.rgb_level)):
             raise InputError(f"fit: rgb_level must be None or positive, got {self.rgb_level}")
-        if not (self.rgb_max_weight >= self.rgb_weight and math.isfinite(self.rgb_max_weight)):
-            raise InputError(f"fit: rgb_max_weight must be at least rgb_weight ({self.rgb_weight}), got {self.rgb_max_weight}")
+        if not (self.rgb_max_weight >= 0 and math.isfinite(self.rgb_max_weight)):
+            raise InputError(f"fit: rgb_max_weight must be >= 0, got {self.rgb_max_weight}")
         if self.search_rgb_weight is not None:
             if not (self.search_rgb_weight >= 0 and math.isfinite(self.search_rgb_weight)):
                 raise InputError(f"fit: search_rgb_weight must be None or >= 0, got {self.search_rgb_weight}")
@@ -336,7 +336,7 @@ class FitConfig:
         if self.rgb_level is None or self.rgb_weight <= 0:
             return self.rgb_weight
         level = self.rgb_level / residual if residual > 0 else math.inf
-        return float(min(self.rgb_max_weight, max(self.rgb_weight, level)))
+        return float(max(self.rgb_weight, min(self.rgb_max_weight, level)))
 
     def image_loss_settings(self):
         """The RGB loss's `losses.ImageLossSettings` (raises `InputError` naming an unknown kind, space or region)."""
