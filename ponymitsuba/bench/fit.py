@@ -281,8 +281,10 @@ def _finished_fit(fit_dir: Path) -> dict | None:
         return None
 
 
-def _cell(value) -> str:
-    return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
+def _cell(value, whole: bool = False) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.{0 if whole else 3}f}" if isinstance(value, float) else str(value)
 
 
 def markdown_table(report: dict) -> str:
@@ -296,7 +298,7 @@ def markdown_table(report: dict) -> str:
         pairs = " / ".join(row["pair_swaps"].get(k, "-") for k in ("front", "back")) if "pair_swaps" in row else "-"
         lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} | {pairs} | {_cell(row.get('rgb_weight'))} |")
     for stat in ("min", "mean") + (("spread",) if seeded else ()):
-        cells = [_cell(report["summary"].get(k, {}).get(stat)) for k in SUMMARISED]
+        cells = [_cell(report["summary"].get(k, {}).get(stat), whole=k == "seconds") for k in SUMMARISED]
         lines.append(f"| **{stat}** | " + " | ".join(cells) + " | | | |")
     return "\n".join(lines)
 
