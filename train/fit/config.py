@@ -179,11 +179,11 @@ class FitConfig:
     candidate once at the fine size, measures its RGB distance r (the mean over the frames of the RGB loss,
     unweighted) and from then on weighs the RGB loss by `rgb_level` / r, kept within [`rgb_weight`,
     `rgb_max_weight`] (metrics.json's `search.rgb_weight`): the weight of a Laplace likelihood of the
-    colours whose scale is the clip's own residual. Where the shading model explains the frames (clips
-    rendered by Lambertian shading: r 0.017-0.022) the shading, which tells the leg in front from the one
-    behind where a pair crosses, weighs 7-9 times more; where it cannot (real footage, a coat that one
-    albedo does not explain: r 0.10-0.11) the weight stays within 1.5 of `rgb_weight`, and the silhouettes
-    are not bent towards colours the model cannot make (docs/experiments/2026-12-24-fit-rgb-level.md).
+    colours whose scale is the clip's own residual. Where the shading model explains the frames (the
+    benchmark's clips, rendered by Lambertian shading: r 0.013-0.065) the shading, which tells the leg in
+    front from the one behind where a pair crosses, weighs 2.3-10 times more; where it cannot (real
+    footage, a coat that one albedo does not explain: r 0.09-0.11) the weight stays at 1.35-1.6, and the
+    silhouettes are not bent towards colours the model cannot make (docs/experiments/2026-12-24-fit-rgb-level.md).
     Each restart calibrates its own run; the restarts are compared at `rgb_weight`. None: `rgb_weight`
     throughout."""
     rgb_max_weight: float = 10.0
