@@ -287,6 +287,11 @@ def _cell(value, whole: bool = False) -> str:
     return f"{value:.{0 if whole else 3}f}" if isinstance(value, float) else str(value)
 
 
+def _figure_cells(figure) -> str:
+    """The cells of `SUMMARISED`, `figure(name)` each: scores to 3 decimals, seconds whole."""
+    return " | ".join(_cell(figure(k), whole=k == "seconds") for k in SUMMARISED)
+
+
 def markdown_table(report: dict) -> str:
     """The per-clip rows and the summary as a Markdown table (phase seconds in the last column)."""
     lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase | front / back pair exchanged | RGB weight |",
@@ -296,10 +301,9 @@ def markdown_table(report: dict) -> str:
         phases = ", ".join(f"{k} {v:.0f}" for k, v in row["phase_seconds"].items())
         name = f"{row['clip']} (seed {row['fit_seed']})" if seeded else row["clip"]
         pairs = " / ".join(row["pair_swaps"].get(k, "-") for k in ("front", "back")) if "pair_swaps" in row else "-"
-        lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in SUMMARISED[:-1]) + f" | {row['seconds']:.0f} | {phases} | {pairs} | {_cell(row.get('rgb_weight'))} |")
+        lines.append(f"| {name} | " + _figure_cells(row.get) + f" | {phases} | {pairs} | {_cell(row.get('rgb_weight'))} |")
     for stat in ("min", "mean") + (("spread",) if seeded else ()):
-        cells = [_cell(report["summary"].get(k, {}).get(stat), whole=k == "seconds") for k in SUMMARISED]
-        lines.append(f"| **{stat}** | " + " | ".join(cells) + " | | | |")
+        lines.append(f"| **{stat}** | " + _figure_cells(lambda k: report["summary"].get(k, {}).get(stat)) + " | | | |")
     return "\n".join(lines)
 
 
