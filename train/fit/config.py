@@ -181,13 +181,15 @@ class FitConfig:
     `rgb_max_weight`] (metrics.json's `search.rgb_weight`): the weight of a Laplace likelihood of the
     colours whose scale is the clip's own residual. Where the shading model explains the frames (the
     benchmark's clips, rendered by Lambertian shading: r 0.013-0.065) the shading, which tells the leg in
-    front from the one behind where a pair crosses, weighs 2.3-10 times more; where it cannot (real
+    front from the one behind where a pair crosses, weighs 2.3-5 times more; where it cannot (real
     footage, a coat that one albedo does not explain: r 0.09-0.11) the weight stays at 1.35-1.6, and the
     silhouettes are not bent towards colours the model cannot make (docs/experiments/2026-12-24-fit-rgb-level.md).
     Each restart calibrates its own run; the restarts are compared at `rgb_weight`. None: `rgb_weight`
     throughout."""
-    rgb_max_weight: float = 10.0
-    """The most the calibration (`rgb_level`) may raise the RGB loss's weight to (a larger `rgb_weight` is kept as it is)."""
+    rgb_max_weight: float = 5.0
+    """The most the calibration (`rgb_level`) may raise the RGB loss's weight to (a larger `rgb_weight` is kept
+    as it is). Higher, the shading pulls the clips whose colours the model explains best off their
+    silhouettes (docs/experiments/2026-12-24-fit-rgb-level.md)."""
     search_rgb_weight: float | None = None
     """Weight of the RGB loss in the scores of the fit's discrete choices alone: the searches' per-frame costs
     (`objective.frame_costs`: poses, bone grids, leg exchanges, propagation) and the finalists' and restarts'
