@@ -72,6 +72,8 @@ def test_fit_from_masks_and_shading(gallop):
     print(f"\nfit: mask IoU {scores['mask_iou']:.3f}, PCK@0.1 {scores['pck@0.1']:.3f}, {seconds:.0f} s")
     assert len(list((root / "fit" / "overlays").glob("*.png"))) == 10 and (root / "fit" / "overlays.mp4").stat().st_size > 0
     print(f"issue 5 acceptance (IoU and PCK >= 0.85, < 600 s): {'met' if scores['mask_iou'] >= 0.85 and scores['pck@0.1'] >= 0.85 and seconds < 600 else 'not met'}")
+    # With the calibrated weight capped at 5 (rgb_max_weight, the default since 2026-12-24 afternoon; weight 4.38,
+    # under the cap): 0.863 / 0.893 in 240 s.
     # With the RGB weight calibrated to the clip (rgb_level, also the default since 2026-12-24; weight 4.65):
     # 0.883 / 0.893 in 246 s on a faster machine (1 run).
     # With the searches on the 2,500-face mesh (the default since 2026-12-24): 0.862 / 0.820 in 412 s and
