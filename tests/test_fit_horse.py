@@ -72,17 +72,6 @@ def test_fit_from_masks_and_shading(gallop):
     print(f"\nfit: mask IoU {scores['mask_iou']:.3f}, PCK@0.1 {scores['pck@0.1']:.3f}, {seconds:.0f} s")
     assert len(list((root / "fit" / "overlays").glob("*.png"))) == 10 and (root / "fit" / "overlays.mp4").stat().st_size > 0
     print(f"issue 5 acceptance (IoU and PCK >= 0.85, < 600 s): {'met' if scores['mask_iou'] >= 0.85 and scores['pck@0.1'] >= 0.85 and seconds < 600 else 'not met'}")
-    # With the calibrated weight capped at 5 (rgb_max_weight, the default since 2026-12-24 afternoon; weight 4.38,
-    # under the cap): 0.863 / 0.893 in 240 s.
-    # With the RGB weight calibrated to the clip (rgb_level, also the default since 2026-12-24; weight 4.65):
-    # 0.883 / 0.893 in 246 s on a faster machine (1 run).
-    # With the searches on the 2,500-face mesh (the default since 2026-12-24): 0.862 / 0.820 in 412 s and
-    # 0.876 / 0.882 in 467 s (2 runs).
-    # Measured with the tip term and the symmetric rig (the defaults since 2026-12-21's evening, chosen on the fit
-    # benchmark's table): 0.870 / 0.770 (the legs off in part, none exchanged, the tail right in every frame),
-    # 0.865 / 0.871, 0.858 / 0.787 and 0.850 / 0.747 (4 runs, 2026-12-21 and -22; 410-511 s).
-    # With the tail switches alone (split_tail_search, tail_strand; the defaults since 2026-12-17): 0.851 / 0.888
-    # and 0.877 / 0.882 (2 runs). Before them, every finalist finished, rig weight 1 and propagation: README clip
-    # 0.875-0.898 and 0.854-0.955 (5 runs); this clip 0.884, 0.888.
+    # The runs at each default: docs/experiments/2026-12-24-readme-clip-runs.md.
     assert scores["mask_iou"] > 0.84 and scores["pck@0.1"] > 0.74
     assert seconds < 600.0
