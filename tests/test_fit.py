@@ -510,6 +510,38 @@ def test_with_a_tail_strand_the_tail_search_keeps_the_attachment_and_finds_the_f
     np.testing.assert_allclose(flexion[:, 0], 35.0, atol=0.5, err_msg=str(flexion))
 
 
+def test_strand_tail_side_searches_the_tail_side_with_its_flexion():
+    """The target's strand tail flexed 35 degrees and turned 40 to the side, seen at three quarters: the
+    tail-pivot search of the flexion alone cannot match it, with `strand_tail_side` (flexion x side) it
+    gets closer, every frame's tail turned off the side the fit started from."""
+    import math
+    from dataclasses import replace
+
+    import torch
+
+    from ponymitsuba.rig.tail import TailStrand
+    from ponymitsuba.train.fit import TAIL_BONE, ClipModel, search_tail_root
+
+    resolution, frames = 96, 2
+    ctx, plain = _side_view(FitConfig(rgb_weight=0.0, split_tail_search=True), resolution, frames)
+    joint = int(ctx.instance.skeleton.bones[TAIL_BONE][0])
+    owned = plain.weights(ctx.rest)[:, TAIL_BONE] > 0.2
+    strand = TailStrand(np.flatnonzero(owned.numpy()), plain.rig.base_joints[joint].numpy().copy())
+    found = {}
+    for with_side in (False, True):
+        model = ClipModel(ctx.instance, frames, refine=False, proportions=False, max_angle_deg=ctx.cfg.max_angle_deg, tail_strand=strand)
+        with torch.no_grad():
+            model.root_rotation.copy_(plain.root_rotation)
+            model.root_rotation[:, 1] += math.pi / 4
+            truth = model.to_angles(model.articulation.detach()).clone()
+            truth[:, TAIL_BONE, 0], truth[:, TAIL_BONE, 1] = math.radians(35.0), math.radians(40.0)
+        targets = _mask_targets(_target_alpha(ctx, model, truth, resolution))
+        found[with_side] = search_tail_root(replace(ctx, cfg=replace(ctx.cfg, strand_tail_side=with_side)), model, targets, seed=3)
+        found[with_side]["side_deg"] = np.degrees(model.to_angles(model.articulation.detach())[:, TAIL_BONE, 1].numpy())
+    assert np.all(found[False]["side_deg"] == 0.0) and np.all(np.abs(found[True]["side_deg"]) >= 15.0 - 1e-3), found
+    assert found[True]["loss"] < found[False]["loss"], found
+
+
 def test_smooth_choice_against_brute_force():
     import itertools
 

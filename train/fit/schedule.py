@@ -263,7 +263,7 @@ class _Run:
         for stage_steps in (half, cfg.coarse_steps - half):
             self.steps.run(candidate, params, stage_steps, ctx.coarse, True, ctx.shade)
             self.clock.lap("coarse")
-            if cfg.tail_root_search and not moves["tail_root"]:
+            if cfg.tail_root_search and (not moves["tail_root"] or (cfg.strand_tail_side and ctx.tail_strand is not None)):
                 moves["tail_root"].append(self.search("tail_root_search", searches.search_tail_root, candidate, ctx.fine, SeedStream.TAIL_ROOT))
             if cfg.bone_search:
                 moves["bone_search"].append(self.search("bone_search", searches.search_bones, candidate, ctx.fine, SeedStream.BONE_SEARCH))

@@ -270,7 +270,8 @@ def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     follows searches the side) give the lowest clip loss, if that beats the current rig as it is (a hanging tail's
     heuristic pivot does not compete: the tail bone's end more than `hanging_drop` below the
     back's middle, see `HANGING_TAIL_DROP`). With a tail strand bound (`FitConfig.tail_strand`) the
-    pivot stays at the strand's attachment and only the per-frame flexions are searched there.
+    pivot stays at the strand's attachment and only the per-frame flexions (with
+    `FitConfig.strand_tail_side`, flexion and side) are searched there.
     Returns the chosen offset from the heuristic joint (None: kept) and the losses."""
     frames = model.articulation.shape[0]
     skeleton = model.instance.skeleton
@@ -280,11 +281,12 @@ def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
     hanging = is_hanging_tail(skeleton, hanging_drop)  # the pivot must move (docs/experiments/2026-12-17-fit-package.md)
     current = model.articulation.detach()
     flex = tail_tip_grid(model.tail_max_angle_deg)
-    grid = ((TAIL_BONE, 0, flex),) if ctx.cfg.split_tail_search else ((TAIL_BONE, 0, flex), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE))
+    with_side = not ctx.cfg.split_tail_search or (model.tail_strand is not None and ctx.cfg.strand_tail_side)
+    grid = ((TAIL_BONE, 0, flex), (TAIL_BONE, 1, (0.0,) + _TAIL_SIDE)) if with_side else ((TAIL_BONE, 0, flex),)
     candidates, _ = grid_candidates(model, grid)  # [1 + C, T, 20, 3]
     if model.tail_strand is not None:
         # The strand's attachment is where the tail leaves the body, measured on the mesh: a pivot
-        # elsewhere turns the strand about a point off its root. Only the flexions are searched there;
+        # elsewhere turns the strand about a point off its root. Only the angles are searched there;
         # the candidates' first row is the current pose, so its cost is the one kept.
         all_costs = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
         costs, choice = all_costs.min(0)
