@@ -122,6 +122,10 @@ def test_a_fit_config_field_added_since_at_its_default_still_matches():
     del uncalibrated["fit_config"]["rgb_level"]  # fitted before the RGB weight was calibrated: at rgb_weight throughout
     assert not bench_fit._same_fit(uncalibrated, wanted)
     assert bench_fit._same_fit(uncalibrated, {**wanted, "fit_config": {**wanted["fit_config"], "rgb_level": None}})
+    flexion_only = json.loads(json.dumps(wanted))
+    del flexion_only["fit_config"]["strand_tail_side"]  # fitted before the strand tail's side was searched
+    assert not bench_fit._same_fit(flexion_only, wanted)
+    assert bench_fit._same_fit(flexion_only, {**wanted, "fit_config": {**wanted["fit_config"], "strand_tail_side": False}})
     assert not bench_fit._same_fit({**older, "frames": 5}, wanted)
     removed = json.loads(json.dumps(older))
     removed["fit_config"]["a_removed_move"] = True

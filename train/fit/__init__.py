@@ -22,8 +22,9 @@ Schedule, and why:
    motions. Each gets a short articulated fit with shading (perspective,
    occlusion order and shading separate the twins);
 3. the `coarse_candidates` lowest-loss candidates' coarse fits (with the discrete moves
-   halfway and at the end: tail pivot, bone grid search, leg exchange, propagation of parts
-   between frames; their candidates on the search mesh where `search_faces` is set), then each
+   halfway and at the end: tail pivot (halfway; both times for a tail strand with
+   `strand_tail_side`), bone grid search, leg exchange, propagation of parts between frames;
+   their candidates on the search mesh where `search_faces` is set), then each
    one's fine fit at full resolution and a lower learning rate (`fine_lr`) for its first
    `fine_race_steps`; the lowest loss there finishes the fine fit and is written
    (`finish_finalists`; off: only the lowest loss after the coarse stage is finished). The

@@ -138,12 +138,13 @@ class FitConfig:
     """Halfway through the coarse stage, try moving the tail bone's pivot (a clip-wide change of
     the rig, see `searches.TAIL_ROOT_OFFSETS`) and keep the place whose best tail angles lower
     the loss; with a tail strand bound (`tail_strand`) the pivot stays where the strand leaves the
-    body and only the tail's flexions are searched there."""
-    strand_tail_side: bool = False
+    body and only the tail's angles are searched there (`strand_tail_side`)."""
+    strand_tail_side: bool = True
     """With a tail strand bound (`tail_strand`), the tail-pivot search scores the tail bone's flexion and side
     angle together (13 x 5 poses a frame instead of 13) and runs after both halves of the coarse stage, not
     the first alone: a tail hidden in the body casts no silhouette edge, and a grid of its flexion alone
-    leaves it hidden where its side angle is off too."""
+    leaves it hidden where its side angle is off too (docs/experiments/2026-12-24-fit-strand-tail-side.md).
+    False: the flexion alone, once."""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     polish_steps: int = 0
