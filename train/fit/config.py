@@ -141,7 +141,7 @@ class FitConfig:
     body and only the tail's angles are searched there (`strand_tail_side`)."""
     strand_tail_side: bool = True
     """With a tail strand bound (`tail_strand`), the tail-pivot search scores the tail bone's flexion and side
-    angle together (13 x 5 poses a frame instead of 13) and runs after both halves of the coarse stage, not
+    angle together (12 x 5 poses a frame instead of 12, at the strand's range) and runs after both halves of the coarse stage, not
     the first alone: a tail hidden in the body casts no silhouette edge, and a grid of its flexion alone
     leaves it hidden where its side angle is off too (docs/experiments/2026-12-24-fit-strand-tail-side.md).
     False: the flexion alone, once."""
