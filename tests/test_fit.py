@@ -242,6 +242,127 @@ def test_mirrored_legs_pose_the_mirror_image():
     assert torch.allclose(only_front[back], posed[back], atol=1e-6) and not torch.allclose(only_front, posed)
 
 
+def test_mirrored_pose_mirrors_every_posed_joint_of_a_symmetric_skeleton():
+    """`mirrored_pose`: the whole pose (spine bones turned to the side and twisted, legs moved) mirrored
+    through the animal's left-right plane poses every joint at its partner's mirror image; twice, the pose."""
+    import torch
+
+    from ponymitsuba.mesh.procedural import make_quadruped
+    from ponymitsuba.rig.rotations import constrain_articulation
+    from ponymitsuba.rig.skeleton import build_skeleton
+    from ponymitsuba.rig.skinning import posed_joints
+    from ponymitsuba.train.fit import mirrored_pose
+
+    vertices = make_quadruped().vertices
+    skeleton = build_skeleton(np.concatenate([vertices, vertices * [-1.0, 1.0, 1.0]]))
+    joints = skeleton.joints
+    mirror = torch.tensor([-1.0, 1.0, 1.0])
+    partner = list(range(9)) + [9 + 3 * {0: 3, 1: 2, 2: 1, 3: 0}[j // 3] + j % 3 for j in range(12)]
+    raw = torch.randn(20, 3, generator=torch.Generator().manual_seed(1)) * 4.0
+    posed = posed_joints(joints, skeleton, constrain_articulation(raw))
+    assert (posed[:9] * mirror - posed[:9]).abs().max() > 0.05  # the spine left its midline
+    torch.testing.assert_close(posed_joints(joints, skeleton, constrain_articulation(mirrored_pose(raw))), (posed * mirror)[partner], atol=1e-4, rtol=0)
+    torch.testing.assert_close(mirrored_pose(mirrored_pose(raw)), raw)
+
+
+def _three_quarter_view(cfg, fov=25.0, translation=0.0, resolution=64, frames=2):
+    """The built-in animal seen at three quarters, moved `translation` towards the camera (at 10), its legs
+    swinging, shaded; returns (ctx, the posed model, targets rendered from it)."""
+    import math
+
+    import torch
+
+    from ponymitsuba.train.fit import Targets, render_clip
+
+    ctx, model = _side_view(cfg, resolution, frames, fov=fov)
+    with torch.no_grad():
+        model.root_rotation[:, 1] = math.pi / 4
+        model.root_translation[:, 2] = translation
+        model.light_direction.copy_(torch.tensor([0.6, 0.5, 0.4]))
+        model.articulation.copy_(model.to_raw(_crossing_legs(frames)))
+        image = render_clip(ctx, model, model.vertices(ctx.rest), resolution, True, seed=3, spp=16)
+    alpha = image[..., 3]
+    masks = _mask_targets(alpha)
+    return ctx, model, Targets(masks.masks, masks.dts, image[..., :3] / alpha.clamp(min=1e-3)[..., None] * masks.masks[..., None], resolution)
+
+
+def test_the_depth_twin_casts_the_silhouette_up_to_perspective_with_the_other_side_shown():
+    """`make_depth_twin`: the posed animal mirrored through the plane facing the camera. From 80 away
+    (nearly orthographic) its silhouette is the fit's own; from the fit's 10, perspective sets them
+    apart; its root is turned to the mirrored heading, its legs' sides exchanged."""
+    import copy
+
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from ponymitsuba.rig.skeleton import FRONT_LEFT, FRONT_RIGHT, mid_bone
+    from ponymitsuba.train.fit import make_depth_twin, render_clip
+
+    ious = {}
+    for distance, fov, translation in (("far", 3.2, -70.0), ("near", 25.0, 0.0)):
+        ctx, model, _ = _three_quarter_view(FitConfig(rgb_weight=0.0), fov, translation)
+        twin = copy.deepcopy(model)
+        make_depth_twin(ctx, model, twin)
+        with torch.no_grad():
+            own_alpha, twin_alpha = (render_clip(ctx, m, m.vertices(ctx.rest), 64, False, seed=1)[..., 3] > 0.5 for m in (model, twin))
+        ious[distance] = float((own_alpha & twin_alpha).sum() / (own_alpha | twin_alpha).sum())
+    assert ious["far"] >= 0.95 and ious["near"] < ious["far"] - 0.1, ious
+    forward = Rotation.from_rotvec(twin.root_rotation.detach().double().numpy()).apply([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(forward, [[np.sin(np.pi / 4), 0.0, -np.cos(np.pi / 4)]] * 2, atol=1e-5)  # the heading's depth mirrored
+    own, mirrored = model.to_angles(model.articulation.detach()), twin.to_angles(twin.articulation.detach())
+    torch.testing.assert_close(mirrored[:, mid_bone(FRONT_LEFT), 0], own[:, mid_bone(FRONT_RIGHT), 0])
+
+
+def test_a_fit_on_the_depth_twin_of_the_truth_takes_the_twin_of_its_twin_once_both_settle():
+    """`keep_depth_side`: a fit that ended on the truth's depth twin, and the twin of that fit (the
+    truth) settled as many steps beside it: the twin's loss is lower and the fit takes it; a fit on
+    the truth keeps its side."""
+    import copy
+
+    from ponymitsuba.train.fit import Optimiser, keep_depth_side, make_depth_twin, score, stage_params
+
+    class Bar:
+        def update(self, steps):
+            pass
+
+    cfg = FitConfig(rgb_weight=0.0, fine_lr=0.003)
+    ctx, truth, targets = _three_quarter_view(cfg)
+    ctx.fine = targets
+    wrong = copy.deepcopy(truth)
+    make_depth_twin(ctx, truth, wrong)
+    assert score(ctx, wrong, 0) > score(ctx, truth, 0)
+    for start, expected in ((wrong, True), (truth, False)):
+        model, twin = copy.deepcopy(start), copy.deepcopy(start)
+        make_depth_twin(ctx, model, twin)
+        steps = Optimiser(ctx, Bar())
+        for side in (model, twin):
+            steps.run(side, stage_params(side, True, False, cfg, lr=cfg.fine_lr), 6, targets, True, False)
+        entry = keep_depth_side(ctx, model, twin, seed=4)
+        assert entry["adopted"] is expected and (entry["twin_loss"] < entry["loss"]) is expected, entry
+        assert score(ctx, model, 0) < score(ctx, wrong, 0)  # the side kept is the truth's
+
+
+def test_the_depth_twin_test_settles_the_twin_beside_the_finished_fit_and_logs_its_choice(fitted, tmp_path, monkeypatch):
+    """`depth_twin_steps`: on the finished fit, its depth twin and the fit itself make that many fine
+    steps each (the fit on with its fine stage's Adam); the choice is logged with both losses, the time
+    under `depth_twin`, and the progress bar counts the steps. A negative count is named."""
+    from ponymitsuba.train.fit import run_length
+
+    root, mesh, _ = fitted
+    runs = _record_optimiser_runs(monkeypatch)
+    cfg = _tiny_schedule(hypotheses=1, coarse_candidates=1, fine_steps=4, depth_twin_steps=3)
+    metrics = fit_clip(root / "clip", mesh, tmp_path / "twin", cfg, show_progress=False)
+    entry, = metrics["search"]["depth_twin"]
+    assert entry["steps"] == 3 and entry["adopted"] == (entry["twin_loss"] < entry["loss"]), entry
+    assert "depth_twin" in metrics["search"]["seconds"]
+    fine_adam = runs[-3][2]  # the fine stage's steps went on with one Adam ...
+    assert [r[0] for r in runs[-2:]] == [3, 3] and runs[-1][2] == fine_adam is not None and runs[-2][2] is None  # ... the twin's a new one
+    assert runs[-2][3] != runs[-1][3]  # two models
+    assert sum(r[0] for r in runs) == run_length(cfg) == run_length(_tiny_schedule(hypotheses=1, coarse_candidates=1, fine_steps=4)) + 6
+    with pytest.raises(InputError, match="depth_twin_steps"):
+        fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(depth_twin_steps=-1), show_progress=False)
+
+
 def _mask_targets(alpha):
     """Fit targets [T, R, R] from rendered alpha: the thresholded masks, both distance transforms
     (as `clip_targets` reads them from a clip), no colour."""

@@ -30,7 +30,10 @@ Schedule, and why:
    (`finish_finalists`; off: only the lowest loss after the coarse stage is finished). The
    start decides the basin, and the loss in the fine fit tells good basins from bad ones best,
    so several starts go this far;
-4. optionally, a last bone search from the fine fit's settled pose and a polish (`polish_steps`).
+4. optionally, a last bone search from the fine fit's settled pose and a polish (`polish_steps`);
+5. optionally (`depth_twin_steps`), the finished fit's depth twin (the whole posed animal
+   mirrored through the plane facing the camera) settled beside it, the lower loss kept: the
+   heading stage's twin is compared before either side has its legs, this one after.
 
 `restarts` runs the whole schedule that many times with other seeds and
 writes the run whose final image loss (one shared scoring render) is lowest.
@@ -78,8 +81,11 @@ from ponymitsuba.train.fit.searches import (
     TAIL_ROOT_OFFSETS,
     bone_search_groups,
     choose_leg_sides,
+    keep_depth_side,
     library_motions,
+    make_depth_twin,
     mirrored_legs,
+    mirrored_pose,
     pose_library,
     propagate_parts,
     search_bones,
@@ -93,7 +99,7 @@ __all__ = [
     "BONE_SEARCH_GROUPS", "LEG_SWAPS", "PROPAGATED_PARTS", "SPLIT_TAIL_BONE_SEARCH_GROUPS", "TAIL_BONE", "TAIL_ROOT_OFFSETS",
     "ClipModel", "FitConfig", "FitContext", "FitInputs", "Optimiser", "SeedStream", "Targets",
     "bone_search_groups", "choose_leg_sides", "clip_loss", "clip_targets", "crop_fov", "depth_flipped_root", "fit_clip", "fit_inputs", "fit_once", "frame_costs",
-    "full_frame_overlay", "image_terms", "initial_albedo", "library_motions", "mirrored_legs", "pose_library",
+    "full_frame_overlay", "image_terms", "initial_albedo", "keep_depth_side", "library_motions", "make_depth_twin", "mirrored_legs", "mirrored_pose", "pose_library",
     "prepare_fit_instance", "propagate_parts", "render_clip", "run_length", "run_seed", "score", "search_bones",
     "search_tail_root", "search_widths", "shading_costs", "smooth_choice", "stage_params", "swap_legs_where_better", "write_outputs",
 ]

@@ -84,6 +84,15 @@ class FitConfig:
     many steps again. The two sides cast nearly the same silhouette; where the legs cross, the near
     leg's edges over the far one are in the shading, and the exchanged start needs these steps to
     settle before it can be compared. Costs (pairs + 2) x this many fine steps. 0: off."""
+    depth_twin_steps: int = 0
+    """At the end of the schedule, test the fit's depth twin: the posed animal mirrored through the
+    plane facing the camera (`searches.make_depth_twin`: the root turned as the heading stage's
+    twin, every bone mirrored, the left and right legs exchanged), which casts the same silhouette
+    up to perspective and shows the animal's other side with the legs' sides swapped. The twin
+    is fitted this many fine steps while the fit makes as many of its own, and the lower
+    `objective.score` is kept. The two differ by perspective alone (a uniformly coloured animal
+    under a distant light shades alike on both), so the twin needs these steps to settle into its
+    own perspective before the loss can compare them. Costs 2 x this many fine steps. 0: off."""
     leg_side_kind: str = "ssim"
     """How `leg_side_steps` compares the sides per frame: an image distance (a `losses.image_loss` kind,
     linear colours, on the solid overlap of the render and the frame), or "cost": the frame's whole cost
@@ -293,6 +302,8 @@ class FitConfig:
             raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
         if not (self.leg_side_significance >= 0 and math.isfinite(self.leg_side_significance)):
             raise InputError(f"fit: leg_side_significance must be >= 0, got {self.leg_side_significance}")
+        if int(self.depth_twin_steps) < 0:
+            raise InputError(f"fit: depth_twin_steps must be >= 0, got {self.depth_twin_steps}")
         if int(self.leg_side_steps) < 0:
             raise InputError(f"fit: leg_side_steps must be >= 0, got {self.leg_side_steps}")
         if not (self.leg_side_switch_cost >= 0 and math.isfinite(self.leg_side_switch_cost)):

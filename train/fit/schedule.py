@@ -43,6 +43,7 @@ class SeedStream(IntEnum):
     PROPAGATE = 23
     LEG_SIDES = 29
     RGB_CALIBRATION = 31
+    DEPTH_TWIN = 37
     RESTART_SCORE = 23  # an alias of PROPAGATE (see the class docstring)
 
 
@@ -131,6 +132,7 @@ def run_length(cfg: FitConfig) -> int:
     finalist_count += finalist_reruns(cfg)
     raced = race_steps(cfg) if cfg.finish_finalists else 0
     fine = finalist_count * raced + cfg.fine_steps - raced + cfg.polish_steps
+    fine += 2 * int(cfg.depth_twin_steps)  # `_Run.depth_twin`: the twin's steps and the fit's beside them
     fine += (len(searches.LEG_PAIRS) + 2) * int(cfg.leg_side_steps)  # `_Run.leg_sides`: a copy per pair, the winner's steps beside them and after
     return cfg.hypotheses * cfg.hypothesis_steps + (keep * per_heading * cfg.candidate_steps if cfg.candidates > 0 else 0) + finalist_count * cfg.coarse_steps + fine
 
@@ -169,7 +171,7 @@ class _Run:
     def __init__(self, ctx: FitContext, bar):
         self.ctx, self.cfg = ctx, ctx.cfg
         self.steps = Optimiser(ctx, bar)
-        self.log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": [], "seconds": {}}
+        self.log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": [], "depth_twin": [], "seconds": {}}
         self.clock = PhaseClock(self.log["seconds"])
 
     def new_model(self, root_rotation: torch.Tensor, root_translation: torch.Tensor) -> ClipModel:
@@ -272,6 +274,22 @@ class _Run:
             if cfg.propagate_reach > 0:
                 moves["propagated"].append(self.search("propagate", searches.propagate_parts, candidate, ctx.fine, SeedStream.PROPAGATE))
 
+    def depth_twin(self, model: ClipModel, fine: FineStage, moves: dict) -> None:
+        """The test of the finished `model`'s depth twin (`FitConfig.depth_twin_steps`): the twin
+        (`searches.make_depth_twin`) fitted as many fine steps, with its own Adam, as `model` makes
+        meanwhile (its fine stage's Adam); the lower score of the two, by one render, is kept in `model`."""
+        cfg, ctx = self.cfg, self.ctx
+        steps = int(cfg.depth_twin_steps)
+        twin = self.model_from(model.state_dict())
+        searches.make_depth_twin(ctx, model, twin)
+        self.steps.run(twin, stage_params(twin, True, ctx.shade, cfg, lr=cfg.fine_lr), steps, ctx.fine, True, ctx.shade)
+        self.steps.run(model, fine.optimiser, steps, ctx.fine, True, ctx.shade)
+        entry = searches.keep_depth_side(ctx, model, twin, run_seed(cfg, SeedStream.DEPTH_TWIN))
+        if entry["adopted"]:
+            fine.optimiser = torch.optim.Adam(stage_params(model, True, ctx.shade, cfg, lr=cfg.fine_lr))  # the fit's moments were of its own side
+        moves["depth_twin"].append({**entry, "steps": steps})
+        self.clock.lap("depth_twin")  # both sides' steps and their scores
+
     def leg_sides(self, model: ClipModel, fine: FineStage, moves: dict) -> None:
         """The test of each leg pair's other side (`FitConfig.leg_side_steps`) on the finished `model`:
         a copy per pair with the pair exchanged, fitted as many fine steps as `model` makes meanwhile
@@ -319,7 +337,7 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     first = {name: value.detach().clone() for name, value in finalists[0][1].state_dict().items()} if reruns else None
     for rank in range(len(finalists) + reruns):
         index, candidate = finalists[rank] if rank < len(finalists) else (finalists[0][0], run.model_from(first))
-        moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": []}
+        moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": [], "depth_twin": []}
         run.coarse(candidate, moves)
         fine = FineStage(run, candidate)
         if cfg.finish_finalists:
@@ -334,6 +352,8 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     if not raced_whole:  # the winner of the race (or, with finish_finalists off, of the coarse stage) goes on
         fine.step(cfg.fine_steps - fine.steps)
         run.polish(model, moves)
+    if cfg.depth_twin_steps > 0:  # on the finished fit: its mirror through the image plane, settled, by the loss
+        run.depth_twin(model, fine, moves)
     if cfg.leg_side_steps > 0:  # on the finished fit: each side settled from there compares by the shading
         run.leg_sides(model, fine, moves)
     run.log.update(moves)  # the searches' choices of the finalist that was written

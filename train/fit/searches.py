@@ -20,6 +20,7 @@ from ponymitsuba.rig.skeleton import (
     LEG_BONES,
     LEG_NAMES,
     LOINS,
+    NUM_SPINE_BONES,
     TAIL_BASE,
     TAIL_TIP,
     foot_bone,
@@ -29,8 +30,8 @@ from ponymitsuba.rig.skeleton import (
 )
 from ponymitsuba.rig.tail import HANGING_TAIL_DROP, is_hanging_tail
 from ponymitsuba.train.fit.context import FitContext, Targets
-from ponymitsuba.train.fit.model import ClipModel
-from ponymitsuba.train.fit.objective import frame_costs
+from ponymitsuba.train.fit.model import ClipModel, depth_flipped_root
+from ponymitsuba.train.fit.objective import frame_costs, score
 
 # --------------------------------------------------------------------------- leg exchange
 
@@ -47,6 +48,10 @@ LEG_SWAPS: tuple[tuple[str, ...], ...] = ((), ("front",), ("back",), ("front", "
 """The exchanges `swap_legs_where_better` tries per frame (the first: none)."""
 
 
+MIRROR_SIGN = torch.tensor([1.0, -1.0, -1.0])
+"""A bone's (flexion, side, twist) mirrored through the animal's left-right plane (`mirrored_legs`)."""
+
+
 def mirrored_legs(raw: torch.Tensor, pairs: tuple[str, ...]) -> torch.Tensor:
     """Raw articulation [..., 20, 3] with the left and right legs of `pairs` exchanged and mirrored.
 
@@ -56,12 +61,45 @@ def mirrored_legs(raw: torch.Tensor, pairs: tuple[str, ...]) -> torch.Tensor:
     The constraint map is odd, so the raw values mirror the same way.
     """
     out = raw.clone()
-    sign = torch.tensor([1.0, -1.0, -1.0], dtype=raw.dtype)
+    sign = MIRROR_SIGN.to(raw.dtype)
     for name in pairs:
         a, b = (foot_bone(leg) for leg in LEG_PAIRS[name])
         out[..., a : a + 3, :] = raw[..., b : b + 3, :] * sign
         out[..., b : b + 3, :] = raw[..., a : a + 3, :] * sign
     return out
+
+
+def mirrored_pose(raw: torch.Tensor) -> torch.Tensor:
+    """Raw articulation [..., 20, 3] of the whole animal mirrored through its left-right plane: every
+    leg pair exchanged (`mirrored_legs`), every spine bone's side and twist negated."""
+    out = mirrored_legs(raw, tuple(LEG_PAIRS))
+    out[..., :NUM_SPINE_BONES, :] = raw[..., :NUM_SPINE_BONES, :] * MIRROR_SIGN.to(raw.dtype)
+    return out
+
+
+@torch.no_grad()
+def make_depth_twin(ctx: FitContext, model: ClipModel, twin: ClipModel) -> None:
+    """Pose `twin` (a copy of `model`) as `model` mirrored through the plane facing the camera: the
+    root as the heading stage's twin (`depth_flipped_root`), the articulation mirrored
+    (`mirrored_pose`), each frame's translation moved so that the posed centroids coincide. For a
+    left-right symmetric animal under an orthographic camera this is the same silhouette with the
+    other side shown and the legs' sides exchanged; the light is kept, so a depth-symmetric limb
+    (a tube) is lit alike on its visible side in both."""
+    twin.root_rotation.copy_(depth_flipped_root(model.root_rotation, ctx.world_to_camera))
+    twin.articulation.copy_(mirrored_pose(model.articulation.detach()))
+    twin.root_translation.add_(model.vertices(ctx.rest).mean(1) - twin.vertices(ctx.rest).mean(1))
+
+
+@torch.no_grad()
+def keep_depth_side(ctx: FitContext, model: ClipModel, twin: ClipModel, seed: int) -> dict:
+    """Score `model` and its depth twin `twin` (`make_depth_twin`, both settled) by one render with
+    `seed` (`objective.score`); where the twin's loss is lower, `model` takes the twin's state.
+    Returns the log entry: both losses and whether the twin was adopted."""
+    own_loss, twin_loss = score(ctx, model, seed), score(ctx, twin, seed)
+    adopted = twin_loss < own_loss
+    if adopted:
+        model.load_state_dict(twin.state_dict())
+    return {"loss": own_loss, "twin_loss": twin_loss, "adopted": adopted}
 
 
 @torch.no_grad()
