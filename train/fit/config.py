@@ -90,9 +90,10 @@ class FitConfig:
     twin, every bone mirrored, the left and right legs exchanged), which casts the same silhouette
     up to perspective and shows the animal's other side with the legs' sides swapped. The twin
     is fitted this many fine steps while the fit makes as many of its own, and the lower
-    `objective.score` is kept. The two differ by perspective alone (a uniformly coloured animal
-    under a distant light shades alike on both), so the twin needs these steps to settle into its
-    own perspective before the loss can compare them. Costs 2 x this many fine steps. 0: off."""
+    `objective.score` is kept. The two differ by perspective, and by the shading where the animal
+    or its light is not left-right symmetric; the twin starts with its ends drawn at the fit's
+    scale (one end nearer the camera than it was) and needs these steps to settle before the loss
+    can compare them. Costs 2 x this many fine steps. 0: off."""
     leg_side_kind: str = "ssim"
     """How `leg_side_steps` compares the sides per frame: an image distance (a `losses.image_loss` kind,
     linear colours, on the solid overlap of the render and the frame), or "cost": the frame's whole cost
