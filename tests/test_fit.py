@@ -355,9 +355,9 @@ def test_the_depth_twin_test_settles_the_twin_beside_the_finished_fit_and_logs_i
     entry, = metrics["search"]["depth_twin"]
     assert entry["steps"] == 3 and entry["adopted"] == (entry["twin_loss"] < entry["loss"]), entry
     assert "depth_twin" in metrics["search"]["seconds"]
-    fine_adam = runs[-3][2]  # the fine stage's steps went on with one Adam ...
-    assert [r[0] for r in runs[-2:]] == [3, 3] and runs[-1][2] == fine_adam is not None and runs[-2][2] is None  # ... the twin's a new one
-    assert runs[-2][3] != runs[-1][3]  # two models
+    fine_stage, twin_steps, own_steps = runs[-3:]
+    assert twin_steps[0] == own_steps[0] == 3 and twin_steps[3] != own_steps[3]  # two models, as many steps each
+    assert fine_stage[2] is not None and own_steps[2] == fine_stage[2] and twin_steps[2] is None  # the fit on with its fine Adam, the twin a new one
     assert sum(r[0] for r in runs) == run_length(cfg) == run_length(_tiny_schedule(hypotheses=1, coarse_candidates=1, fine_steps=4)) + 6
     with pytest.raises(InputError, match="depth_twin_steps"):
         fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(depth_twin_steps=-1), show_progress=False)
