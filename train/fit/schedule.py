@@ -142,6 +142,14 @@ def race_steps(cfg: FitConfig) -> int:
     return cfg.fine_steps if cfg.fine_race_steps <= 0 else min(int(cfg.fine_race_steps), cfg.fine_steps)
 
 
+MOVES = ("tail_root", "bone_search", "leg_swaps", "propagated", "leg_sides", "depth_twin")
+"""The discrete moves' entries of the fit log, one list each per finalist (the written one's in `search`)."""
+
+
+def new_moves() -> dict[str, list]:
+    return {name: [] for name in MOVES}
+
+
 class FineStage:
     """One finalist's fine stage at full resolution and `fine_lr`: its Adam (kept between the
     race and the rest of the stage), the steps it has made and its scores along the way."""
@@ -171,7 +179,7 @@ class _Run:
     def __init__(self, ctx: FitContext, bar):
         self.ctx, self.cfg = ctx, ctx.cfg
         self.steps = Optimiser(ctx, bar)
-        self.log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], "tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": [], "depth_twin": [], "seconds": {}}
+        self.log = {"headings": [], "candidates": [], "library_poses": [], "finalists": [], **new_moves(), "seconds": {}}
         self.clock = PhaseClock(self.log["seconds"])
 
     def new_model(self, root_rotation: torch.Tensor, root_translation: torch.Tensor) -> ClipModel:
@@ -337,7 +345,7 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
     first = {name: value.detach().clone() for name, value in finalists[0][1].state_dict().items()} if reruns else None
     for rank in range(len(finalists) + reruns):
         index, candidate = finalists[rank] if rank < len(finalists) else (finalists[0][0], run.model_from(first))
-        moves = {"tail_root": [], "bone_search": [], "leg_swaps": [], "propagated": [], "leg_sides": [], "depth_twin": []}
+        moves = new_moves()
         run.coarse(candidate, moves)
         fine = FineStage(run, candidate)
         if cfg.finish_finalists:
