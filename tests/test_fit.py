@@ -266,24 +266,16 @@ def test_mirrored_pose_mirrors_every_posed_joint_of_a_symmetric_skeleton():
 
 
 def _three_quarter_view(cfg, fov=25.0, translation=0.0, resolution=64, frames=2):
-    """The built-in animal seen at three quarters, moved `translation` towards the camera (at 10), its legs
-    swinging, shaded; returns (ctx, the posed model, targets rendered from it)."""
+    """`_crossing_legs_view` at three quarters, moved `translation` towards the camera (at 10), the model
+    posed as the truth; returns (ctx, the posed model, targets rendered from it)."""
     import math
 
     import torch
 
-    from ponymitsuba.train.fit import Targets, render_clip
-
-    ctx, model = _side_view(cfg, resolution, frames, fov=fov)
+    ctx, model, truth, targets = _crossing_legs_view(cfg, frames, resolution, yaw=math.pi / 4, translation=translation, fov=fov)
     with torch.no_grad():
-        model.root_rotation[:, 1] = math.pi / 4
-        model.root_translation[:, 2] = translation
-        model.light_direction.copy_(torch.tensor([0.6, 0.5, 0.4]))
-        model.articulation.copy_(model.to_raw(_crossing_legs(frames)))
-        image = render_clip(ctx, model, model.vertices(ctx.rest), resolution, True, seed=3, spp=16)
-    alpha = image[..., 3]
-    masks = _mask_targets(alpha)
-    return ctx, model, Targets(masks.masks, masks.dts, image[..., :3] / alpha.clamp(min=1e-3)[..., None] * masks.masks[..., None], resolution)
+        model.articulation.copy_(truth)
+    return ctx, model, targets
 
 
 def test_the_depth_twin_casts_the_silhouette_up_to_perspective_with_the_other_side_shown():
@@ -893,16 +885,19 @@ def _crossing_legs(frames):
     return angles
 
 
-def _crossing_legs_view(cfg: FitConfig, frames: int, resolution: int = 96):
-    """A side view (`_side_view`) lit from the near side and above, and its targets: the model posed with
-    `_crossing_legs`, rendered shaded (mask, distance transforms, colours). Returns (ctx, model, the raw
-    articulation of the truth [T, 20, 3], targets)."""
+def _crossing_legs_view(cfg: FitConfig, frames: int, resolution: int = 96, yaw: float | None = None, translation: float = 0.0, fov: float = 25.0):
+    """A side view (`_side_view`; `yaw` another heading, `translation` towards the camera) lit from the near
+    side and above, and its targets: the model posed with `_crossing_legs`, rendered shaded (mask, distance
+    transforms, colours). Returns (ctx, model, the raw articulation of the truth [T, 20, 3], targets)."""
     import torch
 
     from ponymitsuba.train.fit import Targets, render_clip
 
-    ctx, model = _side_view(cfg, resolution, frames)
+    ctx, model = _side_view(cfg, resolution, frames, fov=fov)
     with torch.no_grad():
+        if yaw is not None:
+            model.root_rotation[:, 1] = yaw
+        model.root_translation[:, 2] = translation
         model.light_direction.copy_(torch.tensor([0.6, 0.5, 0.4]))
         truth = model.to_raw(_crossing_legs(frames))
         image = render_clip(ctx, model, model.vertices(ctx.rest, rotations=model.to_angles(truth)), resolution, True, seed=3, spp=32)
