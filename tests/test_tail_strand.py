@@ -2,6 +2,7 @@
 alone, and the tail bone's wider flexion range in the fit's constraint map."""
 
 import numpy as np
+import pytest
 import torch
 import trimesh
 
@@ -90,3 +91,127 @@ def test_the_fits_tail_range_follows_the_strand_unless_given():
     with_strand = FitContext(FitConfig(), instance, 25.0)
     with_strand.tail_strand = TailStrand(np.arange(3), np.zeros(3))
     assert with_strand.tail_max_angle_deg == STRAND_MAX_ANGLE_DEG
+
+
+@pytest.fixture(scope="module")
+def horse_strand(data_dir, tmp_path_factory):
+    """The real horse's fit instance (as `fit` prepares it) and its tail strand."""
+    from ponymitsuba.mesh.io import save_mesh
+    from ponymitsuba.mesh.types import TriMesh
+    from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
+
+    data = np.load(data_dir / "horse_gallop" / "horse_gallop.npz")
+    path = tmp_path_factory.mktemp("horse") / "horse_rest.ply"
+    save_mesh(path, TriMesh(data["rest_vertices"], data["faces"]))
+    instance, _ = prepare_fit_instance(str(path), FitConfig())
+    return instance, find_tail_strand(np.asarray(instance.rest_vertices), np.asarray(instance.mesh.faces))
+
+
+def test_a_bent_strand_turns_its_far_part_about_the_pivot(horse_strand):
+    """The strand bent by a flexion of 50 degrees: every vertex past the ramp (the tip among them) lands at
+    pivot + R_x(50) (v - pivot), the rotation about the body's x written out by hand; the body and the
+    strand's near half stay; the weight rises along the strand; no bend changes nothing."""
+    import math
+
+    from ponymitsuba.rig.tail import BEND_AT, BEND_RAMP, strand_bend
+
+    instance, strand = horse_strand
+    rest = instance.rest_vertices.detach()
+    bend = strand_bend(rest.numpy(), strand)
+    along = np.zeros(len(rest))
+    along[strand.vertices] = strand.along
+    in_strand = np.zeros(len(rest), bool)
+    in_strand[strand.vertices] = True
+    weight = bend.weight.numpy()
+    assert np.all(weight[~in_strand] == 0) and np.all(weight[in_strand & (along <= BEND_AT - BEND_RAMP / 2)] == 0)
+    far = in_strand & (along >= BEND_AT + BEND_RAMP / 2)
+    assert far.sum() > 20 and np.all(weight[far] == 1)
+    order = np.argsort(along[in_strand])
+    assert np.all(np.diff(weight[in_strand][order]) >= 0), "the weight never falls towards the tip"
+
+    torch.testing.assert_close(bend.bend(rest, torch.zeros(2, 2)), rest.expand(2, -1, -1))
+    c, s = math.cos(math.radians(50.0)), math.sin(math.radians(50.0))
+    turn = torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    bent = bend.bend(rest, torch.tensor([[0.0, 0.0], [math.radians(50.0), 0.0]]))
+    torch.testing.assert_close(bent[0], rest)
+    expected = (rest[far] - bend.pivot) @ turn.T + bend.pivot
+    torch.testing.assert_close(bent[1, far], expected, atol=1e-5, rtol=0)
+    torch.testing.assert_close(bent[1, weight == 0], rest[weight == 0])
+    tip = int(np.argmin(rest[:, 2].numpy()))
+    assert far[tip] and float((bent[1, tip] - rest[tip]).norm()) > 0.1
+
+
+def test_the_bend_moves_the_posed_strand_and_its_gradient_matches_finite_differences(horse_strand):
+    """Through `ClipModel.vertices`: with a bend range the posed mesh is the unbent one at zero angles,
+    only the strand's far part moves with the angles, and d(posed tip) / d(raw angles) agrees with
+    central differences."""
+    from ponymitsuba.train.fit import ClipModel
+
+    instance, strand = horse_strand
+    rest = instance.rest_vertices.detach()
+    rigid = ClipModel(instance, 2, False, False, 90.0, tail_strand=strand)
+    bent = ClipModel(instance, 2, False, False, 90.0, tail_strand=strand, tail_bend_deg=90.0)
+    with torch.no_grad():
+        for model in (rigid, bent):
+            model.articulation[:, TAIL_TIP, 0] = 0.7  # the strand streams out
+    torch.testing.assert_close(bent.vertices(rest), rigid.vertices(rest))
+    tip = int(np.argmin(rest[:, 2].numpy()))
+    probe = torch.tensor([0.3, -0.8, 0.5])
+
+    def tip_along_probe(raw):
+        with torch.no_grad():
+            bent.tail_bend_raw.copy_(raw)
+        return (bent.vertices(rest)[:, tip] @ probe).detach()  # [T]
+
+    raw = torch.tensor([[0.4, -0.2], [-0.3, 0.6]])
+    with torch.no_grad():
+        bent.tail_bend_raw.copy_(raw)
+    (bent.vertices(rest)[:, tip] @ probe).sum().backward()
+    numeric = torch.zeros(2, 2)
+    for t in range(2):
+        for k in range(2):
+            step = torch.zeros(2, 2)
+            step[t, k] = 1e-2
+            numeric[t, k] = (tip_along_probe(raw + step)[t] - tip_along_probe(raw - step)[t]) / 2e-2
+    torch.testing.assert_close(bent.tail_bend_raw.grad, numeric, atol=2e-3, rtol=2e-2)
+    assert float(numeric.abs().min()) > 1e-2, numeric
+    moved = (bent.vertices(rest) - rigid.vertices(rest)).norm(dim=-1).detach()  # [T, V]
+    assert np.all(moved.numpy()[:, bent.tail_bend.weight.numpy() == 0] < 1e-5)
+
+
+def test_the_fit_bends_the_strand_to_a_hooked_target_tail(horse_strand):
+    """The horse seen from the side, its tail streaming out; the target's strand bent by 55 and 35 degrees of
+    flexion. From a straight strand, Adam on the bend's angles alone through the fit's loss (mask terms,
+    one Mitsuba render a step) reaches each frame's flexion within 12 degrees and lowers the loss."""
+    import math
+
+    from test_fit import _mask_targets
+
+    from ponymitsuba.scenes.camera import Camera
+    from ponymitsuba.train.fit import ClipModel, FitConfig, FitContext, clip_loss, render_clip
+
+    instance, strand = horse_strand
+    resolution = 128
+    cfg = FitConfig(rgb_weight=0.0, tail_bend_deg=90.0)
+    ctx = FitContext(cfg, instance, 12.0, world_to_camera=Camera(width=resolution, height=resolution).world_to_camera)  # the horse fills the crop
+    assert ctx.tail_strand is not None
+    model = ClipModel(instance, 2, False, False, cfg.max_angle_deg, tail_strand=ctx.tail_strand, tail_max_angle_deg=ctx.tail_max_angle_deg,
+                      tail_bend_deg=cfg.tail_bend_deg)
+    truth = torch.tensor([55.0, 35.0])
+    with torch.no_grad():
+        model.root_rotation[:, 1] = math.pi / 2
+        model.articulation[:, TAIL_TIP, 0] = 0.6
+        model.tail_bend_raw[:, 0] = torch.atanh(torch.deg2rad(truth) / model.tail_bend_range)
+        targets = _mask_targets(render_clip(ctx, model, model.vertices(ctx.rest), resolution, False, seed=1)[..., 3])
+        model.tail_bend_raw.zero_()
+    optimiser = torch.optim.Adam([model.tail_bend_raw], lr=0.1)
+    losses = []
+    for step in range(60):
+        optimiser.zero_grad()
+        loss, _ = clip_loss(ctx, model, targets, True, False, seed=100 + step)
+        loss.backward()
+        optimiser.step()
+        losses.append(float(loss.detach()))
+    flexion = torch.rad2deg(model.tail_bend_angles().detach()[:, 0])
+    assert torch.all((flexion - truth).abs() < 12.0), flexion
+    assert np.mean(losses[-5:]) < np.mean(losses[:5]), losses

@@ -37,6 +37,7 @@ class TailStrand:
 
     vertices: np.ndarray  # [S] indices into the rest vertices
     attachment: np.ndarray  # [3] rest position where the strand leaves the body (the tail bone's pivot)
+    along: np.ndarray | None = None  # [S] geodesic share of the way from the attachment (0) to the tip (1); None: unknown
 
 
 def find_tail_strand(vertices: np.ndarray, faces: np.ndarray, band: float = 0.06, widen: float = 2.0, min_rings: int = 5) -> TailStrand | None:
@@ -73,7 +74,8 @@ def find_tail_strand(vertices: np.ndarray, faces: np.ndarray, band: float = 0.06
                 typical = 1.25 * float(np.median([r for _, r, _ in rings]))
                 end = next(k for k in range(len(rings) - 1, -1, -1) if rings[k][1] <= typical)
                 end_d, _, attachment = rings[end]
-                return TailStrand(np.nonzero(distance <= end_d - band / 1.5)[0], attachment)
+                strand = np.nonzero(distance <= end_d - band / 1.5)[0]
+                return TailStrand(strand, attachment, np.clip(1.0 - distance[strand] / end_d, 0.0, 1.0))
             rings.append((d, radius, centre))
         d += band / 1.5
     return None
@@ -90,3 +92,54 @@ def strand_weights(weights: torch.Tensor, strand: torch.Tensor, bone: int = TAIL
     rigid = torch.zeros_like(weights)
     rigid[:, bone] = 1.0
     return torch.where(strand[:, None], rigid, others)
+
+
+BEND_AT = 0.6
+"""Where along the strand (attachment 0, tip 1) a bent tail bends: a gallop's streaming tail hooks
+down over its last third or so (docs/experiments/2026-12-25-fit-tail-bend.md)."""
+BEND_RAMP = 0.2
+"""The length (in the same share of the strand) over which the bend's weight rises from 0 to 1,
+centred on `BEND_AT`: a rounded bend, not a kink."""
+
+
+@dataclass
+class StrandBend:
+    """A second joint inside a tail strand: the strand's far part turns about `pivot` by per-frame
+    (flexion, side) angles, blended in by `weight` (rest space, before the tail bone moves the strand)."""
+
+    weight: torch.Tensor  # [V] 0 on the body and the strand's near part, rising to 1 past the bend
+    pivot: torch.Tensor  # [3] rest position of the bend (the strand's centre line at `BEND_AT`)
+    axes: torch.Tensor  # [2, 3] unit axes of the flexion (the body's left-right x) and of the side bend
+
+    def bend(self, rest: torch.Tensor, angles: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """Rest vertices [V, 3] with the strand bent by `angles` [T, 2] (radians: flexion, side) -> [T, V, 3];
+        `weight` [V] (default `self.weight`) for another mesh of the same rest space (e.g. the input mesh)."""
+        from ponymitsuba.rig.rotations import axis_angle_to_matrix
+
+        weight = self.weight if weight is None else weight
+        turn = axis_angle_to_matrix(angles.to(rest.dtype) @ self.axes.to(rest.dtype))  # [T, 3, 3]
+        pivot = self.pivot.to(rest.dtype)
+        turned = (rest - pivot) @ turn.transpose(-1, -2) + pivot  # [T, V, 3]
+        return rest + weight.to(rest.dtype)[:, None] * (turned - rest)
+
+
+def strand_bend(rest: np.ndarray, strand: TailStrand, at: float = BEND_AT, ramp: float = BEND_RAMP) -> StrandBend:
+    """The `StrandBend` of `strand` on rest vertices [V, 3]: the pivot the centroid of the strand's
+    vertices within 0.05 of `at` along it, the side axis perpendicular to the body's x and to the
+    strand's direction past the bend (pivot to the centroid of its last tenth)."""
+    if strand.along is None:
+        raise ValueError("the tail strand has no positions along it (`TailStrand.along`): it cannot bend")
+    v = np.asarray(rest, dtype=np.float64)
+    along = np.asarray(strand.along, dtype=np.float64)
+    ring = np.abs(along - at) <= 0.05
+    pivot = v[strand.vertices[ring]].mean(0) if ring.any() else v[strand.vertices[np.argmin(np.abs(along - at))]]
+    direction = v[strand.vertices[along >= 0.9]].mean(0) - pivot
+    flexion = np.array([1.0, 0.0, 0.0])
+    side = np.cross(direction, flexion)
+    if np.linalg.norm(side) < 1e-9:  # a strand along the body's x: no side bend to tell apart
+        side = np.array([0.0, 1.0, 0.0])
+    weight = np.zeros(len(v))
+    weight[strand.vertices] = np.clip((along - (at - ramp / 2)) / ramp, 0.0, 1.0)
+    weight = weight * weight * (3.0 - 2.0 * weight)  # smoothstep: no kink where the bend starts or ends
+    return StrandBend(torch.tensor(weight, dtype=torch.float32), torch.tensor(pivot, dtype=torch.float32),
+                      torch.tensor(np.stack([flexion, side / np.linalg.norm(side)]), dtype=torch.float32))

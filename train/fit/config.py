@@ -155,6 +155,12 @@ class FitConfig:
     the first alone: a tail hidden in the body casts no silhouette edge, and a grid of its flexion alone
     leaves it hidden where its side angle is off too (docs/experiments/2026-12-24-fit-strand-tail-side.md).
     False: the flexion alone, once."""
+    tail_bend_deg: float = 0.0
+    """With a tail strand bound (`tail_strand`), a second joint inside the strand (`rig.tail.StrandBend`,
+    `rig.tail.BEND_AT` of the way to the tip): per frame its flexion and side angle, each within this many
+    degrees, fitted with the articulation (under its smoothness and regulariser) and written into the meshes.
+    A strand bound to the tail bone alone keeps the rest mesh's tail shape, and a gallop's streaming tail
+    hooks down at its tip in some frames (docs/experiments/2026-12-25-fit-tail-bend.md). 0: a rigid strand."""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     polish_steps: int = 0

@@ -16,7 +16,7 @@ class ClipModel(torch.nn.Module):
     and (`roughness` given: the "pbr" fit with the principled BSDF) the BSDF's roughness."""
 
     def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0, roughness: float | None = None,
-                 tail_strand=None, tail_max_angle_deg: float | None = None, symmetric_rig: bool = False):
+                 tail_strand=None, tail_max_angle_deg: float | None = None, symmetric_rig: bool = False, tail_bend_deg: float = 0.0):
         from ponymitsuba.rig.refine import RigRefinement
         from ponymitsuba.rig.skeleton import TAIL_TIP
 
@@ -36,6 +36,13 @@ class ClipModel(torch.nn.Module):
             self.tail_strand = torch.zeros(len(instance.rest_vertices), dtype=torch.bool)
             self.tail_strand[torch.as_tensor(tail_strand.vertices)] = True
             self.rig.base_joints[int(instance.skeleton.bones[TAIL_TIP][0])] = torch.as_tensor(tail_strand.attachment, dtype=self.rig.base_joints.dtype)
+        self.tail_bend, self.tail_bend_raw = None, None  # the strand's second joint (`FitConfig.tail_bend_deg`) and its raw angles [T, 2]
+        self.tail_bend_range = math.radians(float(tail_bend_deg))
+        if tail_strand is not None and tail_bend_deg > 0:
+            from ponymitsuba.rig.tail import strand_bend
+
+            self.tail_bend = strand_bend(instance.rest_vertices.detach().numpy(), tail_strand)
+            self.tail_bend_raw = torch.nn.Parameter(torch.zeros(frames, 2))
         self.log_scale = torch.nn.Parameter(torch.zeros(3), requires_grad=proportions)
         self.light_direction = torch.nn.Parameter(torch.tensor([0.3, 0.8, 0.5]))  # towards the light, world
         self.light_raw = torch.nn.Parameter(torch.tensor([0.0, 0.0]))  # ambient, diffuse before their range maps
@@ -60,6 +67,10 @@ class ClipModel(torch.nn.Module):
 
     def rotations(self) -> torch.Tensor:
         return self.to_angles(self.articulation)
+
+    def tail_bend_angles(self) -> torch.Tensor | None:
+        """[T, 2] radians (flexion, side) of the tail strand's bend, each within `FitConfig.tail_bend_deg`; None without one."""
+        return None if self.tail_bend_raw is None else self.tail_bend_range * torch.tanh(self.tail_bend_raw)
 
     def lights(self):
         from ponymitsuba.render import Lights
@@ -87,13 +98,19 @@ class ClipModel(torch.nn.Module):
         weights = self.rig.weights(rest)
         return weights if self.tail_strand is None else strand_weights(weights, self.tail_strand)
 
-    def vertices(self, rest: torch.Tensor, weights: torch.Tensor | None = None, rotations: torch.Tensor | None = None) -> torch.Tensor:
-        """Posed vertices [T, V, 3] of `rest` [V, 3] (weights [V, B] default: `weights(rest)`, `rest` the fit mesh's)."""
+    def vertices(self, rest: torch.Tensor, weights: torch.Tensor | None = None, rotations: torch.Tensor | None = None,
+                 bend_weight: torch.Tensor | None = None) -> torch.Tensor:
+        """Posed vertices [T, V, 3] of `rest` [V, 3] (weights [V, B] default: `weights(rest)`, `rest` the fit mesh's;
+        with a tail bend, `bend_weight` [V] for a mesh other than the fit mesh, e.g. the input mesh)."""
         from ponymitsuba.rig.skinning import pose
 
         scale = self.log_scale.exp()
         if weights is None:
             weights = self.weights(rest)
+        if self.tail_bend is not None:  # the strand is bound to the tail bone alone: bent in rest space, then carried rigidly
+            if bend_weight is None and len(rest) != len(self.tail_bend.weight):
+                raise ValueError(f"rest vertices [{len(rest)}, 3] are not the fit mesh's ({len(self.tail_bend.weight)}): pass their bend_weight")
+            rest = self.tail_bend.bend(rest, self.tail_bend_angles(), bend_weight)
         rotations = self.rotations() if rotations is None else rotations
         return pose(rest * scale, self.instance.skeleton, rotations, self.root_rotation, self.root_translation,
                     weights=weights, joints=self.rig.joints() * scale, root_format="axis_angle")

@@ -83,6 +83,9 @@ def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: b
         loss = loss + cfg.smooth_weight * ((model.root_translation[1:] - model.root_translation[:-1]) ** 2).mean()
     if articulate:
         rotations = model.rotations()
+        bend = model.tail_bend_angles()
+        if bend is not None:  # the tail strand's second joint: two more angles of the pose, held like a bone's
+            rotations = torch.cat([rotations.flatten(1), bend], 1)  # [T, 20 * 3 + 2]
         if frames > 2:
             loss = loss + cfg.smooth_weight * losses.articulation_smoothness(rotations, dim=0)
         loss = loss + cfg.articulation_weight * losses.articulation_regulariser(rotations) + cfg.rig_weight * model.rig.regulariser()

@@ -62,7 +62,9 @@ def write_outputs(out: Path, data, ctx: FitContext, sequence, indices, frames, m
         rotations = model.rotations()
         weights_input = instance.clean.transfer_to_input(model.weights(instance.rest_vertices))
         rest_input = torch.as_tensor(instance.similarity.apply(instance.input_mesh.vertices), dtype=torch.float32)
-        posed_input = model.vertices(rest_input, weights=weights_input, rotations=rotations)
+        bend_input = None if model.tail_bend is None else instance.clean.transfer_to_input(model.tail_bend.weight[:, None])[:, 0]
+        posed_input = model.vertices(rest_input, weights=weights_input, rotations=rotations, bend_weight=bend_input)
+        bends = model.tail_bend_angles()
     records, pictures = [], []
     for t, index in enumerate(indices):
         number = int(sequence.indices[index])
@@ -74,6 +76,7 @@ def write_outputs(out: Path, data, ctx: FitContext, sequence, indices, frames, m
             "frame": number,
             "root_pose": {"axis_angle": model.root_rotation[t].tolist(), "translation": model.root_translation[t].tolist()},
             "bone_rotations_euler_xyz": rotations[t].tolist(),
+            **({} if bends is None else {"tail_bend_deg": torch.rad2deg(bends[t]).tolist()}),  # the strand's (flexion, side)
             "projection": projection.tolist(),
             "crop_box": [float(x0), float(y0), float(side)],
             "full_size": [int(s) for s in frames[t].full_size],

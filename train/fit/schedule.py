@@ -106,7 +106,8 @@ def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig
     lr = cfg.lr if lr is None else float(lr)
     groups = [{"params": [model.root_rotation, model.root_translation]}]
     if articulate:
-        groups.append({"params": [model.articulation], "lr": lr * cfg.articulation_lr_scale})
+        articulation = [model.articulation] + ([model.tail_bend_raw] if model.tail_bend_raw is not None else [])
+        groups.append({"params": articulation, "lr": lr * cfg.articulation_lr_scale})
         groups.append({"params": [p for p in (model.log_scale, *model.rig.parameters()) if p.requires_grad]})
     if shade:
         groups.append({"params": [model.light_direction, model.light_raw, model.albedo_raw]
@@ -185,7 +186,8 @@ class _Run:
     def new_model(self, root_rotation: torch.Tensor, root_translation: torch.Tensor) -> ClipModel:
         model = ClipModel(self.ctx.instance, self.ctx.frames, self.cfg.refine_rig, self.ctx.proportions, self.cfg.max_angle_deg,
                           roughness=self.cfg.pbr.roughness if self.cfg.fits_roughness else None, tail_strand=self.ctx.tail_strand,
-                          tail_max_angle_deg=self.ctx.tail_max_angle_deg, symmetric_rig=self.cfg.symmetric_rig)
+                          tail_max_angle_deg=self.ctx.tail_max_angle_deg, symmetric_rig=self.cfg.symmetric_rig,
+                          tail_bend_deg=self.cfg.tail_bend_deg)
         with torch.no_grad():
             model.root_rotation.copy_(root_rotation)
             model.root_translation.copy_(root_translation)

@@ -87,6 +87,8 @@ def make_depth_twin(ctx: FitContext, model: ClipModel, twin: ClipModel) -> None:
     (a tube) is lit alike on its visible side in both."""
     twin.root_rotation.copy_(depth_flipped_root(model.root_rotation, ctx.world_to_camera))
     twin.articulation.copy_(mirrored_pose(model.articulation.detach()))
+    if model.tail_bend_raw is not None:  # the strand's bend: its flexion kept, its side the other way
+        twin.tail_bend_raw.copy_(model.tail_bend_raw * torch.tensor([1.0, -1.0]))
     twin.root_translation.add_(model.vertices(ctx.rest).mean(1) - twin.vertices(ctx.rest).mean(1))
 
 
