@@ -251,7 +251,8 @@ BENCH_MARKER = "bench_fit.json"
 """Written into a clip's fit folder once its fit has finished: what it was fitted from (the resume check)."""
 
 
-BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False, "rgb_level": None, "strand_tail_side": False}
+BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False, "rgb_level": None, "strand_tail_side": False,
+                              "tail_bend_deg": 0.0}
 """`FitConfig` fields whose default is not what the fit did before the field existed: the value that did."""
 
 

@@ -96,7 +96,7 @@ def strand_weights(weights: torch.Tensor, strand: torch.Tensor, bone: int = TAIL
 
 BEND_AT = 0.6
 """Where along the strand (attachment 0, tip 1) a bent tail bends: a gallop's streaming tail hooks
-down over its last third or so (docs/experiments/2026-12-25-fit-tail-bend.md)."""
+down over its last third or so (docs/experiments/2026-12-24-fit-smoothness-tail-bend.md)."""
 BEND_RAMP = 0.2
 """The length (in the same share of the strand) over which the bend's weight rises from 0 to 1,
 centred on `BEND_AT`: a rounded bend, not a kink."""

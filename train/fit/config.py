@@ -155,12 +155,12 @@ class FitConfig:
     the first alone: a tail hidden in the body casts no silhouette edge, and a grid of its flexion alone
     leaves it hidden where its side angle is off too (docs/experiments/2026-12-24-fit-strand-tail-side.md).
     False: the flexion alone, once."""
-    tail_bend_deg: float = 0.0
+    tail_bend_deg: float = 90.0
     """With a tail strand bound (`tail_strand`), a second joint inside the strand (`rig.tail.StrandBend`,
     `rig.tail.BEND_AT` of the way to the tip): per frame its flexion and side angle, each within this many
     degrees, fitted with the articulation (under its smoothness and regulariser) and written into the meshes.
     A strand bound to the tail bone alone keeps the rest mesh's tail shape, and a gallop's streaming tail
-    hooks down at its tip in some frames (docs/experiments/2026-12-25-fit-tail-bend.md). 0: a rigid strand."""
+    hooks down at its tip in some frames (docs/experiments/2026-12-24-fit-smoothness-tail-bend.md). 0: a rigid strand."""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     polish_steps: int = 0
@@ -246,8 +246,11 @@ class FitConfig:
     distances in crop widths. A leg laid on its partner's silhouette leg, or a tail hidden in the rump, leaves a
     target tip unmatched, which the mask terms hardly price (a thin part has few pixels, little depth). It is part
     of every loss the fit scores by (the stages, the searches, the finalists). 0: off (the fit before 2026-12-21's evening)."""
-    smooth_weight: float = 1.0
-    """Temporal smoothness of the root pose and of the articulation velocities."""
+    smooth_weight: float = 0.1
+    """Weight of the temporal smoothness of the root pose (squared steps) and of the articulation (squared
+    accelerations, `losses.articulation_smoothness`). 1.0 before 2026-12-24's night: it held a gallop's legs
+    back where they cross, and a bounce is smoother than a crossing
+    (docs/experiments/2026-12-24-fit-smoothness-tail-bend.md)."""
     max_angle_deg: float = 90.0
     """Range of every bone angle in the constraint map (`constrain_articulation`; the legs' side
     and twist angles get 0.3 of it). The public code's 60 degrees suit network outputs; a
