@@ -215,3 +215,13 @@ def test_the_fit_bends_the_strand_to_a_hooked_target_tail(horse_strand):
     flexion = torch.rad2deg(model.tail_bend_angles().detach()[:, 0])
     assert torch.all((flexion - truth).abs() < 12.0), flexion
     assert np.mean(losses[-5:]) < np.mean(losses[:5]), losses
+
+
+def test_the_bend_range_and_the_smoothness_weight_are_validated():
+    from ponymitsuba.errors import InputError
+    from ponymitsuba.train.fit import FitConfig
+
+    FitConfig(tail_bend_deg=0.0).validate()
+    for bad in ({"tail_bend_deg": -5.0}, {"tail_bend_deg": 200.0}, {"tail_bend_deg": float("nan")}, {"smooth_weight": -1.0}, {"smooth_weight": float("inf")}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            FitConfig(**bad).validate()

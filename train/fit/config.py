@@ -297,6 +297,10 @@ class FitConfig:
         for name in ("lr", "fine_lr"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
+        if not (0.0 <= self.tail_bend_deg <= 180.0):
+            raise InputError(f"fit: tail_bend_deg must be in [0, 180] (0: a rigid tail strand), got {self.tail_bend_deg}")
+        if not (self.smooth_weight >= 0 and math.isfinite(self.smooth_weight)):
+            raise InputError(f"fit: smooth_weight must be >= 0, got {self.smooth_weight}")
         if not (self.rgb_weight >= 0 and math.isfinite(self.rgb_weight)):
             raise InputError(f"fit: rgb_weight must be >= 0, got {self.rgb_weight}")
         if self.rgb_level is not None and not (self.rgb_level > 0 and math.isfinite(self.rgb_level)):
