@@ -10,22 +10,30 @@ from ponymitsuba.rig.skeleton import TAIL_TIP
 from ponymitsuba.rig.tail import find_tail_strand, strand_weights
 
 
-def test_the_horses_strand_is_its_hanging_tail_and_stops_at_the_rump(data_dir, tmp_path):
+@pytest.fixture(scope="module")
+def horse_strand(data_dir, tmp_path_factory):
+    """The real horse's fit instance (as `fit` prepares it) and its tail strand."""
+    from ponymitsuba.mesh.io import save_mesh
+    from ponymitsuba.mesh.types import TriMesh
+    from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
+
+    data = np.load(data_dir / "horse_gallop" / "horse_gallop.npz")
+    path = tmp_path_factory.mktemp("horse") / "horse_rest.ply"
+    save_mesh(path, TriMesh(data["rest_vertices"], data["faces"]))
+    instance, _ = prepare_fit_instance(str(path), FitConfig())
+    return instance, find_tail_strand(np.asarray(instance.rest_vertices), np.asarray(instance.mesh.faces))
+
+
+def test_the_horses_strand_is_its_hanging_tail_and_stops_at_the_rump(horse_strand):
     """The real horse's rest mesh (decimated for the fit as `fit` does): its tail hangs behind the
     thighs from the top of the rump. The strand holds every vertex behind the thighs (z < -0.93 in
     the fit's rest units, the longest side 2), none of the front half, and leaves the body above
     the tail's hanging part."""
-    from ponymitsuba.mesh.io import save_mesh
-    from ponymitsuba.mesh.types import TriMesh
     from ponymitsuba.rig.tail import is_hanging_tail
-    from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
 
-    data = np.load(data_dir / "horse_gallop" / "horse_gallop.npz")
-    save_mesh(tmp_path / "horse_rest.ply", TriMesh(data["rest_vertices"], data["faces"]))
-    instance, _ = prepare_fit_instance(str(tmp_path / "horse_rest.ply"), FitConfig())
+    instance, strand = horse_strand
     rest = np.asarray(instance.rest_vertices)
     assert is_hanging_tail(instance.skeleton)
-    strand = find_tail_strand(rest, np.asarray(instance.mesh.faces))
     assert strand is not None
     found = np.zeros(len(rest), bool)
     found[strand.vertices] = True
@@ -91,20 +99,6 @@ def test_the_fits_tail_range_follows_the_strand_unless_given():
     with_strand = FitContext(FitConfig(), instance, 25.0)
     with_strand.tail_strand = TailStrand(np.arange(3), np.zeros(3))
     assert with_strand.tail_max_angle_deg == STRAND_MAX_ANGLE_DEG
-
-
-@pytest.fixture(scope="module")
-def horse_strand(data_dir, tmp_path_factory):
-    """The real horse's fit instance (as `fit` prepares it) and its tail strand."""
-    from ponymitsuba.mesh.io import save_mesh
-    from ponymitsuba.mesh.types import TriMesh
-    from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
-
-    data = np.load(data_dir / "horse_gallop" / "horse_gallop.npz")
-    path = tmp_path_factory.mktemp("horse") / "horse_rest.ply"
-    save_mesh(path, TriMesh(data["rest_vertices"], data["faces"]))
-    instance, _ = prepare_fit_instance(str(path), FitConfig())
-    return instance, find_tail_strand(np.asarray(instance.rest_vertices), np.asarray(instance.mesh.faces))
 
 
 def test_a_bent_strand_turns_its_far_part_about_the_pivot(horse_strand):

@@ -107,13 +107,22 @@ class ClipModel(torch.nn.Module):
         scale = self.log_scale.exp()
         if weights is None:
             weights = self.weights(rest)
-        if self.tail_bend is not None:  # the strand is bound to the tail bone alone: bent in rest space, then carried rigidly
-            if bend_weight is None and len(rest) != len(self.tail_bend.weight):
-                raise ValueError(f"rest vertices [{len(rest)}, 3] are not the fit mesh's ({len(self.tail_bend.weight)}): pass their bend_weight")
-            rest = self.tail_bend.bend(rest, self.tail_bend_angles(), bend_weight)
         rotations = self.rotations() if rotations is None else rotations
-        return pose(rest * scale, self.instance.skeleton, rotations, self.root_rotation, self.root_translation,
-                    weights=weights, joints=self.rig.joints() * scale, root_format="axis_angle")
+        joints = self.rig.joints() * scale
+
+        def posed(points: torch.Tensor, point_weights: torch.Tensor) -> torch.Tensor:
+            return pose(points * scale, self.instance.skeleton, rotations, self.root_rotation, self.root_translation,
+                        weights=point_weights, joints=joints, root_format="axis_angle")
+
+        whole = posed(rest, weights)  # one rest mesh for every frame: skinning's shared fast path
+        if self.tail_bend is None:
+            return whole
+        if bend_weight is None and len(rest) != len(self.tail_bend.weight):
+            raise ValueError(f"rest vertices [{len(rest)}, 3] are not the fit mesh's ({len(self.tail_bend.weight)}): pass their bend_weight")
+        bend_weight = self.tail_bend.weight if bend_weight is None else bend_weight
+        moved = torch.nonzero(bend_weight > 0)[:, 0]  # the strand's far part: bent in rest space per frame, then carried rigidly
+        bent = self.tail_bend.bend(rest[moved], self.tail_bend_angles(), bend_weight[moved])  # [T, M, 3]
+        return whole.index_copy(-2, moved, posed(bent, weights[moved]))
 
 
 def depth_flipped_root(root_rotation: torch.Tensor, world_to_camera: np.ndarray) -> torch.Tensor:
