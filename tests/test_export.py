@@ -373,7 +373,8 @@ def test_fit_folder_rebuilds_the_fitted_rig(tmp_path):
     for t in range(3):
         save_mesh(fit_dir / "meshes" / f"{t:07d}.ply", TriMesh(posed_input[t], instance.input_mesh.faces))
 
-    rebuilt = _fit_mesh(doc, fit_dir / "poses.json")
+    rebuilt, bend = _fit_mesh(doc, fit_dir / "poses.json")
+    assert bend is None and rebuilt.extra_joints == ()  # the built-in animal's tail does not hang: no strand
     again = pose(torch.as_tensor(rebuilt.vertices), instance.skeleton, rotations.double(), model.root_rotation.detach().double(),
                  model.root_translation.detach().double(), weights=torch.as_tensor(rebuilt.weights),
                  joints=torch.as_tensor(rebuilt.joints), root_format="axis_angle").numpy()
@@ -383,6 +384,80 @@ def test_fit_folder_rebuilds_the_fitted_rig(tmp_path):
     assert summary["frames"] == [3] and summary["vertices"] == len(posed_input[0])
     posed, _ = skin_glb((tmp_path / "fit.glb").read_bytes(), 0, 0.2)  # frame 2 at the fit's 10 fps
     assert np.abs(posed - posed_input[2]).max() / size < TRUNCATION_BOUND
+
+
+@pytest.fixture(scope="module")
+def horse_fit_instance(data_dir, tmp_path_factory):
+    """(the real horse's rest mesh file, its fit instance as `fit` prepares it at the defaults)."""
+    from ponymitsuba.mesh.io import save_mesh
+    from ponymitsuba.mesh.types import TriMesh
+    from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
+
+    data = np.load(data_dir / "horse_gallop" / "horse_gallop.npz")
+    mesh_path = tmp_path_factory.mktemp("horse") / "horse_rest.ply"
+    save_mesh(mesh_path, TriMesh(data["rest_vertices"], data["faces"]))
+    return mesh_path, prepare_fit_instance(str(mesh_path), FitConfig())[0]
+
+
+@pytest.mark.parametrize("log_scale", [(0.0, 0.0, 0.0), (0.06, -0.04, 0.03)], ids=["mesh-proportions", "stretched"])
+def test_a_fit_of_a_hanging_tail_exports_its_strand_and_bend(horse_fit_instance, tmp_path, log_scale):
+    """The real horse (a hanging tail): its fit binds the tail strand to the tail bone alone and bends it per
+    frame (`tail_bend_deg`). The .glb carries both (the bend as a 22nd joint under the tail bone), and the
+    independent glTF skinner re-poses the bent tail as the fit's `ClipModel.vertices` posed the input mesh,
+    within 1e-5 of the mesh size, at the mesh's proportions and stretched by them (the fit bends before it
+    stretches: the joint's turn is made in the unstretched space)."""
+    from dataclasses import asdict
+
+    from ponymitsuba.mesh.io import save_mesh
+    from ponymitsuba.mesh.types import TriMesh
+    from ponymitsuba.rig.tail import hanging_tail_strand
+    from ponymitsuba.train.export import export_glb
+    from ponymitsuba.train.fit import ClipModel, FitConfig
+
+    mesh_path, instance = horse_fit_instance
+    cfg = FitConfig()
+    strand = hanging_tail_strand(instance)
+    assert strand is not None
+    frames = 3
+    model = ClipModel(instance, frames, refine=True, proportions=True, tail_strand=strand, tail_bend_deg=cfg.tail_bend_deg)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        model.rig.joint_offsets.copy_(0.02 * torch.randn(model.rig.joint_offsets.shape, generator=g))
+        model.log_scale.copy_(torch.tensor(log_scale))
+        model.articulation.copy_(2.0 * torch.randn(model.articulation.shape, generator=g))
+        model.root_rotation.copy_(0.4 * torch.randn(frames, 3, generator=g))
+        model.root_translation.copy_(0.2 * torch.randn(frames, 3, generator=g))
+        model.tail_bend_raw.copy_(torch.tensor([[0.8, 0.3], [-0.6, 0.0], [0.2, -0.9]]))  # up to 60 degrees
+        rotations = model.rotations()
+        weights_input = instance.clean.transfer_to_input(model.weights(instance.rest_vertices))
+        bend_input = instance.clean.transfer_to_input(model.tail_bend.weight[:, None])[:, 0]
+        rest_input = torch.as_tensor(instance.similarity.apply(instance.input_mesh.vertices), dtype=torch.float32)
+        posed_input = model.vertices(rest_input, weights=weights_input, rotations=rotations, bend_weight=bend_input).double().numpy()
+        unbent = model.vertices(rest_input, weights=weights_input, rotations=rotations, bend_weight=torch.zeros_like(bend_input)).double().numpy()
+        scale = model.log_scale.exp()
+        clip = {"albedo": [0.5, 0.4, 0.3], "scale": scale.tolist(), "skinning_temperature": float(model.rig.temperature()),
+                "rest_joints": (model.rig.joints() * scale).tolist()}
+        degrees = torch.rad2deg(model.tail_bend_angles())
+    records = [{"frame": t, "root_pose": {"axis_angle": model.root_rotation[t].tolist(), "translation": model.root_translation[t].tolist()},
+                "bone_rotations_euler_xyz": rotations[t].tolist(), "tail_bend_deg": degrees[t].tolist()} for t in range(frames)]
+    fit_dir = tmp_path / "fit"
+    fit_dir.mkdir()
+    (fit_dir / "poses.json").write_text(json.dumps({"config": asdict(cfg), "mesh": str(mesh_path), "clip": clip, "frames": records}))
+    for t in range(frames):
+        save_mesh(fit_dir / "meshes" / f"{t:07d}.ply", TriMesh(posed_input[t], instance.input_mesh.faces))
+
+    export_glb(fit_dir, tmp_path / "horse.glb")
+    data_glb = (tmp_path / "horse.glb").read_bytes()
+    gltf = pygltflib.GLTF2.load_from_bytes(data_glb)
+    assert len(gltf.skins[0].joints) == 22 and gltf.nodes[gltf.skins[0].joints[-1]].name == "tail_bend"
+    size = float(np.ptp(posed_input[0], 0).max())
+    bent = bend_input.numpy() > 0
+    moved = np.linalg.norm(posed_input - unbent, axis=-1).max(0)[bent]
+    assert moved.max() / size > 0.05  # the bend moves the tail's far part visibly
+    for t in range(frames):
+        posed, _ = skin_glb(data_glb, 0, t / 10.0)
+        assert np.abs(posed[bent] - posed_input[t][bent]).max() / size < 1e-5
+        assert np.abs(posed - posed_input[t]).max() / size < TRUNCATION_BOUND
 
 
 def test_generate_output_exports_its_own_posed_meshes(tmp_path):

@@ -1168,3 +1168,20 @@ def test_bad_rgb_weights_are_refused(settings, message):
     with pytest.raises(InputError, match=message):
         FitConfig(**settings).validate()
     assert FitConfig(search_rgb_weight=4.0).choice_rgb_weight == 4.0 and FitConfig(rgb_weight=2.0).choice_rgb_weight == 2.0
+
+
+def test_a_recorded_config_reads_back_as_the_fit_that_wrote_it():
+    """`FitConfig.from_record` (the export's reading of poses.json): recorded fields kept, a field added since at the
+    value that behaves as the fit did before it (a fit from before the tail strand had none), unknown fields and
+    the render options' `pbr` group left out."""
+    from dataclasses import asdict
+
+    from ponymitsuba.train.fit.config import BEHAVIOUR_BEFORE_THE_FIELD
+
+    now = asdict(FitConfig(seed=3, tail_bend_deg=45.0))
+    assert FitConfig.from_record(now) == FitConfig(seed=3, tail_bend_deg=45.0)
+    old = {k: v for k, v in now.items() if k not in ("tail_strand", "tail_bend_deg", "pbr")}
+    old["a_field_since_removed"] = 1
+    read = FitConfig.from_record(old)
+    assert read.seed == 3 and read.tail_strand is False and read.tail_bend_deg == 0.0
+    assert all(getattr(FitConfig.from_record({}), k) == v for k, v in BEHAVIOUR_BEFORE_THE_FIELD.items())

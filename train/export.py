@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import fields
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -167,18 +167,19 @@ def user_mesh(instance, weights: torch.Tensor | None = None, joints=None, scale=
                        None if joints is None else np.asarray(joints, dtype=np.float64), colors, None, name)
 
 
-def _fit_mesh(doc: dict, poses: Path) -> SkinnedMesh:
-    """The fitted animal of a poses.json: the fit's instance with its refined joints, temperature and proportions."""
+def _fit_mesh(doc: dict, poses: Path) -> tuple[SkinnedMesh, np.ndarray | None]:
+    """(the fitted animal of a poses.json, its tail bend's rotations [T, 1, 3, 3] or None): the fit's instance with its
+    refined joints, temperature and proportions, a hanging tail's strand bound to the tail bone alone and, where
+    the fit bent it (`tail_bend_deg` per frame), the bend as an extra joint of the tail bone."""
     from ponymitsuba.rig.skinning import skinning_weights
+    from ponymitsuba.rig.tail import hanging_tail_strand, strand_weights
     from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
 
     mesh = doc.get("mesh")
     clip = doc.get("clip") or {}
     if not isinstance(mesh, str):
         raise InputError("the fit names no mesh ('mesh')", poses)
-    known = {f.name for f in fields(FitConfig)}
-    # (the fit's render options, a nested "pbr" group, do not choose the instance: left at their defaults)
-    cfg = FitConfig(**{k: v for k, v in (doc.get("config") or {}).items() if k in known and k != "pbr"})
+    cfg = FitConfig.from_record(doc.get("config") or {})
     instance, _ = prepare_fit_instance(mesh, cfg)
     try:
         scale = np.asarray(clip.get("scale", [1.0, 1.0, 1.0]), dtype=np.float64).reshape(3)
@@ -190,8 +191,41 @@ def _fit_mesh(doc: dict, poses: Path) -> SkinnedMesh:
         raise InputError("the fit's rig (clip.scale, rest_joints, skinning_temperature) holds NaN, infinite or non-positive values", poses)
     weights = skinning_weights(instance.rest_vertices, torch.as_tensor(joints / scale, dtype=torch.float32), instance.skeleton,
                                temperature, "public")
+    strand = hanging_tail_strand(instance) if cfg.tail_strand else None
+    if strand is not None:
+        weights = strand_weights(weights, strand.mask(len(weights)))
     albedo = clip.get("albedo", _MESH_ALBEDO)
-    return user_mesh(instance, weights, joints, scale, albedo, name=mesh)
+    animal = user_mesh(instance, weights, joints, scale, albedo, name=mesh)
+    bends = [f.get("tail_bend_deg") for f in doc["frames"]]
+    if strand is None or cfg.tail_bend_deg <= 0 or all(b is None for b in bends):
+        return animal, None
+    return _with_tail_bend(animal, instance, strand, scale, bends, poses)
+
+
+def _with_tail_bend(animal: SkinnedMesh, instance, strand, scale: np.ndarray, bends: list, poses: Path) -> tuple[SkinnedMesh, np.ndarray]:
+    """`animal` (the fit's input mesh, strand bound) with the fit's tail bend (`rig.tail.StrandBend`) as an extra joint
+    under the tail bone, and its rotation per frame from the fit's (flexion, side) degrees `bends` [T][2].
+
+    The fit bends the rest mesh before its proportions `scale` stretch it: the joint turns in the unstretched
+    rest space (`ExtraJoint.stretch`), so the .glb bends the tail as the fit's meshes do."""
+    from scipy.spatial.transform import Rotation
+
+    from ponymitsuba.io.gltf import ExtraJoint
+    from ponymitsuba.rig.skeleton import TAIL_TIP
+    from ponymitsuba.rig.tail import strand_bend
+
+    try:
+        degrees = np.array(bends, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"the fit's tail_bend_deg must be [flexion, side] in every frame: {err}", poses) from None
+    if degrees.shape != (len(bends), 2) or not np.isfinite(degrees).all():
+        raise InputError(f"the fit's tail_bend_deg must be finite [flexion, side] in every frame, got shape {degrees.shape}", poses)
+    bend = strand_bend(instance.rest_vertices.detach().numpy(), strand)
+    turns = Rotation.from_rotvec(np.radians(degrees) @ bend.axes.double().numpy()).as_matrix()  # [T, 3, 3]
+    w_bend = np.clip(instance.clean.transfer_to_input(bend.weight[:, None].double())[:, 0].numpy(), 0.0, 1.0)  # (rounding past 1)
+    weights = np.concatenate([animal.weights * (1.0 - w_bend)[:, None], w_bend[:, None]], 1)
+    joint = ExtraJoint("tail_bend", TAIL_TIP, bend.pivot.double().numpy() * scale, scale)
+    return replace(animal, weights=weights, extra_joints=(joint,)), turns[:, None]
 
 
 def _stage1_instance_spec(run: str | None) -> tuple[str | None, str]:
@@ -263,13 +297,15 @@ def export_glb(source: str | os.PathLike | None = None, out: str | os.PathLike |
         same = kind == "fit" and isinstance(doc.get("mesh"), str) and (
             doc["mesh"] == mesh or (builtin_seed(mesh) is None and Path(doc["mesh"]).resolve() == Path(mesh).resolve()))
         if same:
-            animal, written = _fit_mesh(doc, path), next(iter(sorted((path.parent / "meshes").glob("*.ply"))), None)
+            (animal, bend), written = _fit_mesh(doc, path), next(iter(sorted((path.parent / "meshes").glob("*.ply"))), None)
+            clips = [replace(c, extra_rotations=bend) for c in clips]
         else:
             animal = user_mesh(prepare_instance(mesh, skinning="public"), name=mesh)
     elif kind == "gait":
         raise InputError("a gait motion file has no animal of its own: pass --mesh MESH (or builtin) with --motion", path)
     elif kind == "fit":
-        animal, written = _fit_mesh(doc, path), next(iter(sorted((path.parent / "meshes").glob("*.ply"))), None)
+        (animal, bend), written = _fit_mesh(doc, path), next(iter(sorted((path.parent / "meshes").glob("*.ply"))), None)
+        clips = [replace(c, extra_rotations=bend) for c in clips]
     else:
         animal = _motions_mesh(doc, path)
         first = (doc["motions"][0] or {}).get("meshes") if isinstance(doc["motions"][0], dict) else None

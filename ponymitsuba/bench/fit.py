@@ -251,16 +251,12 @@ BENCH_MARKER = "bench_fit.json"
 """Written into a clip's fit folder once its fit has finished: what it was fitted from (the resume check)."""
 
 
-BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False, "rgb_level": None, "strand_tail_side": False,
-                              "tail_bend_deg": 0.0}
-"""`FitConfig` fields whose default is not what the fit did before the field existed: the value that did."""
-
-
 def _same_fit(finished: dict | None, wanted: dict) -> bool:
     """Whether a finished fit's marker is the fit `wanted` describes. A `FitConfig` field the marker lacks (added
     to the fit since) counts as the same when `wanted` has it at the value that behaves as the fit did before
     the field existed (its default, or `BEHAVIOUR_BEFORE_THE_FIELD`), so a table measured before stays reusable."""
     from ponymitsuba.train.fit import FitConfig
+    from ponymitsuba.train.fit.config import BEHAVIOUR_BEFORE_THE_FIELD
 
     if finished is None or {k: v for k, v in finished.items() if k != "fit_config"} != {k: v for k, v in wanted.items() if k != "fit_config"}:
         return False

@@ -26,6 +26,19 @@ influences:
 
 so that world_b(t) IBM_b = Root(t) S_b(t), the project's skinning transform
 with the root pose applied (by induction over the bone tree).
+
+A mesh may carry joints beyond the skeleton's bones (``ExtraJoint``: a fitted
+tail strand's bend, ``rig.tail.StrandBend``), each under a bone p, turning
+about a rest point c by a per-frame rotation R_e(t)
+(``MotionClip.extra_rotations``) made in a rest space stretched by D (a
+diagonal: the fit's proportions, which it applies after the bend): T_e =
+translate(c) D R_e D^-1 translate(-c). Its skinning weights are the mesh's
+columns after the bones'. Two nodes carry it, a still frame node under the
+bone's and the joint under that:
+
+    frame node: local = F_p^-1 translate(c) D;  joint node: local = R_e(t);  inverse bind: D^-1 translate(-c)
+
+so that world_e(t) IBM_e = Root(t) S_p(t) T_e(t) exactly, stretch and all.
 """
 
 from __future__ import annotations
@@ -39,10 +52,22 @@ import numpy as np
 
 from ponymitsuba.errors import InputError
 
-__all__ = ["MotionClip", "SkinnedMesh", "glb_bytes", "limit_influences", "matrix_to_quaternion", "write_glb"]
+__all__ = ["ExtraJoint", "MotionClip", "SkinnedMesh", "glb_bytes", "limit_influences", "matrix_to_quaternion", "write_glb"]
 
 _FLOAT, _UBYTE, _USHORT, _UINT = 5126, 5121, 5123, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+
+
+@dataclass
+class ExtraJoint:
+    """A joint beyond the skeleton's bones: under bone `parent`, it turns about `pivot` [3] (its rest position,
+    SPEC frame) by a rotation per frame (`MotionClip.extra_rotations`) made in the rest space stretched by
+    `stretch` [3] per axis (None: unstretched), e.g. a fitted tail strand's bend under the fit's proportions."""
+
+    name: str
+    parent: int
+    pivot: np.ndarray
+    stretch: np.ndarray | None = None
 
 
 @dataclass
@@ -50,8 +75,9 @@ class SkinnedMesh:
     """A rest mesh with its rig.
 
     vertices [V, 3] rest positions (SPEC frame); faces [F, 3] (counter-clockwise from outside); skeleton (bone
-    tree); weights [V, B] skinning weights (rows sum to 1); joints [J, 3] rest joints (None: the skeleton's);
-    colors [V, 3] linear RGB in [0, 1] (None: grey); normals [V, 3] (None: computed); name for messages (the file).
+    tree); weights [V, B + E] skinning weights (rows sum to 1; a column per bone, then per extra joint); joints
+    [J, 3] rest joints (None: the skeleton's); colors [V, 3] linear RGB in [0, 1] (None: grey); normals [V, 3]
+    (None: computed); name for messages (the file); extra_joints the E `ExtraJoint`s (none by default).
     """
 
     vertices: np.ndarray
@@ -62,12 +88,14 @@ class SkinnedMesh:
     colors: np.ndarray | None = None
     normals: np.ndarray | None = None
     name: str = "<mesh>"
+    extra_joints: tuple[ExtraJoint, ...] = ()
 
 
 @dataclass
 class MotionClip:
     """One motion: angles [T, B, 3] (Euler XYZ radians, each bone's local frame), root_axis_angle [T, 3] and
-    root_translation [T, 3] (SPEC frame, applied after the articulation), fps (frames per second of its keys)."""
+    root_translation [T, 3] (SPEC frame, applied after the articulation), fps (frames per second of its keys),
+    extra_rotations [T, E, 3, 3] (rest-space rotations of the mesh's extra joints about their pivots; None: at rest)."""
 
     name: str
     angles: np.ndarray
@@ -75,6 +103,7 @@ class MotionClip:
     root_translation: np.ndarray | None = None
     fps: float = 10.0
     source: str = field(default="<motion>")
+    extra_rotations: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- maths (numpy, float64)
@@ -203,9 +232,18 @@ def _check_mesh(mesh: SkinnedMesh) -> tuple[np.ndarray, ...]:
     if not np.isfinite(v).all():
         raise InputError("vertices hold NaN or infinite values", name)
     nb = mesh.skeleton.num_bones
+    for e, extra in enumerate(mesh.extra_joints):
+        pivot = np.asarray(extra.pivot, dtype=np.float64)
+        stretch = np.ones(3) if extra.stretch is None else np.asarray(extra.stretch, dtype=np.float64)
+        if not 0 <= int(extra.parent) < nb or pivot.shape != (3,) or not np.isfinite(pivot).all():
+            raise InputError(f"extra joint {e} ({extra.name}): its parent must be a bone 0..{nb - 1} and its pivot a finite [3], "
+                             f"got parent {extra.parent} and pivot shape {pivot.shape}", name)
+        if stretch.shape != (3,) or not (np.isfinite(stretch).all() and (stretch > 0).all()):
+            raise InputError(f"extra joint {e} ({extra.name}): its stretch must be a positive finite [3], got {stretch.tolist()}", name)
+    columns = nb + len(mesh.extra_joints)
     w = np.asarray(mesh.weights, dtype=np.float64)
-    if w.ndim != 2 or w.shape[1] != nb:
-        raise InputError(f"skinning weights must be [V, {nb}] (one column per bone), got shape {w.shape}", name)
+    if w.ndim != 2 or w.shape[1] != columns:
+        raise InputError(f"skinning weights must be [V, {columns}] (one column per bone, then per extra joint), got shape {w.shape}", name)
     if len(w) != len(v):
         raise InputError(f"vertex-count mismatch: {len(w)} rows of skinning weights for {len(v)} vertices", name)
     if not np.isfinite(w).all() or (w < 0).any() or (w.sum(1) <= 0).any():
@@ -228,7 +266,8 @@ def _check_mesh(mesh: SkinnedMesh) -> tuple[np.ndarray, ...]:
     return v, f, w, joints, extras[0], extras[1]
 
 
-def _check_motion(motion: MotionClip, bones: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _check_motion(motion: MotionClip, bones: int, extras: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(angles [T, B, 3], root rotation [T, 3], root translation [T, 3], extra rotations [T, E, 3, 3]) of a motion."""
     where = f"{motion.source} ({motion.name})" if motion.source != motion.name else motion.name
     a = np.asarray(motion.angles, dtype=np.float64)
     if a.ndim != 3 or a.shape[1:] != (bones, 3) or len(a) == 0:
@@ -244,7 +283,15 @@ def _check_motion(motion: MotionClip, bones: int) -> tuple[np.ndarray, np.ndarra
             raise InputError(f"frame {int(bad[0][0])}: {key} hold NaN or infinite values", where)
     if not (isinstance(motion.fps, (int, float)) and math.isfinite(motion.fps) and motion.fps > 0):
         raise InputError(f"fps must be a positive number, got {motion.fps!r}", where)
-    return a, r, p
+    if motion.extra_rotations is None:
+        e = np.broadcast_to(np.eye(3), (t, extras, 3, 3))
+    else:
+        e = np.asarray(motion.extra_rotations, dtype=np.float64)
+        if e.shape != (t, extras, 3, 3):
+            raise InputError(f"extra joint rotations must be [{t}, {extras}, 3, 3] (the mesh has {extras} extra joints), got shape {e.shape}", where)
+        if not np.isfinite(e).all() or np.abs(e @ np.swapaxes(e, -1, -2) - np.eye(3)).max() > 1e-5 or (np.linalg.det(e) <= 0).any():
+            raise InputError("extra joint rotations must be finite rotation matrices", where)
+    return a, r, p, e
 
 
 # --------------------------------------------------------------------------- the file
@@ -283,6 +330,18 @@ class _Buffer:
         return data + b"\0" * ((-len(data)) % 4)
 
 
+def _translation(offset) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, 3] = offset
+    return m
+
+
+def _linear(m: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = m
+    return out
+
+
 def _column_major(m: np.ndarray) -> np.ndarray:
     """[N, 4, 4] matrices -> [N, 16] float32 in glTF's column-major order."""
     return np.ascontiguousarray(np.swapaxes(m, -1, -2).reshape(len(m), 16), dtype=np.float32)
@@ -298,7 +357,8 @@ def glb_bytes(mesh: SkinnedMesh, motions: list[MotionClip], influences: int = 4,
     v, f, w, joints, colors, normals = _check_mesh(mesh)
     skeleton = mesh.skeleton
     nb = skeleton.num_bones
-    checked = [_check_motion(m, nb) for m in motions]
+    extra_joints = list(mesh.extra_joints)
+    checked = [_check_motion(m, nb, len(extra_joints)) for m in motions]
     if normals is None:
         from ponymitsuba.mesh.types import vertex_normals
 
@@ -313,28 +373,41 @@ def glb_bytes(mesh: SkinnedMesh, motions: list[MotionClip], influences: int = 4,
         "COLOR_0": buf.add(np.clip(colors, 0.0, 1.0).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER),
     }
     index, weight = limit_influences(w, influences)
-    joint_type, joint_dtype = (_UBYTE, np.uint8) if nb + 1 < 256 else (_USHORT, np.uint16)
+    joint_type, joint_dtype = (_UBYTE, np.uint8) if nb + len(extra_joints) + 1 < 256 else (_USHORT, np.uint16)
     for s in range(influences // 4):
-        attributes[f"JOINTS_{s}"] = buf.add((index[:, 4 * s:4 * s + 4] + 1).astype(joint_dtype), joint_type, "VEC4", _ARRAY_BUFFER)
-        attributes[f"WEIGHTS_{s}"] = buf.add(weight[:, 4 * s:4 * s + 4].astype(np.float32), _FLOAT, "VEC4", _ARRAY_BUFFER)
+        slot_weights = weight[:, 4 * s:4 * s + 4].astype(np.float32)
+        slot_joints = np.where(slot_weights > 0.0, index[:, 4 * s:4 * s + 4] + 1, 0)  # an empty slot names joint 0 (glTF 2.0, 3.7.3.1)
+        attributes[f"JOINTS_{s}"] = buf.add(slot_joints.astype(joint_dtype), joint_type, "VEC4", _ARRAY_BUFFER)
+        attributes[f"WEIGHTS_{s}"] = buf.add(slot_weights, _FLOAT, "VEC4", _ARRAY_BUFFER)
     indices = buf.add(f.reshape(-1).astype(np.uint32), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER, bounds=True)
-    ibm = buf.add(_column_major(rig["inverse_bind"]), _FLOAT, "MAT4")
+    # an extra joint's frame node: translate(pivot) D under the parent's rest frame A_p (the module docstring)
+    stretches = [np.diag(np.ones(3) if x.stretch is None else np.asarray(x.stretch, dtype=np.float64)) for x in extra_joints]
+    extra_frames = [np.linalg.inv(rig["frames"][int(x.parent)]) @ _translation(x.pivot) @ _linear(d) for x, d in zip(extra_joints, stretches)]
+    extra_bind = [_linear(np.linalg.inv(d)) @ _translation(-np.asarray(x.pivot, dtype=np.float64)) for x, d in zip(extra_joints, stretches)]
+    ibm = buf.add(_column_major(np.concatenate([rig["inverse_bind"], np.reshape(extra_bind, (-1, 4, 4))])), _FLOAT, "MAT4")
 
-    # nodes: 0 the mesh, 1 the root joint, 2 + b bone b
+    # nodes: 0 the mesh, 1 the root joint, 2 + b bone b, 2 + B + 2e extra joint e's frame node, 3 + B + 2e its joint
     local = rig["local_rest"]
     nodes = [{"name": mesh_name(mesh), "mesh": 0, "skin": 0}, {"name": "root", "translation": rig["pivot"].tolist(), "children": []}]
     rest_q = matrix_to_quaternion(local[:, :3, :3])
     for b in range(nb):
         nodes.append({"name": skeleton.names[b], "translation": local[b, :3, 3].tolist(), "rotation": rest_q[b].tolist()})
+    for e, (extra, frame, d) in enumerate(zip(extra_joints, extra_frames, stretches)):
+        rotation = frame[:3, :3] @ np.linalg.inv(d)  # the parent's rest rotation, the stretch taken out: TRS
+        nodes.append({"name": f"{extra.name}_frame", "translation": frame[:3, 3].tolist(),
+                      "rotation": matrix_to_quaternion(rotation[None])[0].tolist(), "scale": np.diag(d).tolist(), "children": [3 + nb + 2 * e]})
+        nodes.append({"name": extra.name})
     for b in range(nb):
         parent = 1 if skeleton.parents[b] < 0 else 2 + int(skeleton.parents[b])
         nodes[parent].setdefault("children", []).append(2 + b)
+    for e, extra in enumerate(extra_joints):
+        nodes[2 + int(extra.parent)].setdefault("children", []).append(2 + nb + 2 * e)
     for node in nodes:
         if node.get("children") == []:
             del node["children"]
 
     animations = []
-    for motion, (angles, root_aa, root_t) in zip(motions, checked):
+    for motion, (angles, root_aa, root_t, extra_r) in zip(motions, checked):
         frames = len(angles)
         times = buf.add((np.arange(frames, dtype=np.float64) / float(motion.fps)).astype(np.float32), _FLOAT, "SCALAR", bounds=True)
         samplers, channels = [], []
@@ -350,6 +423,8 @@ def glb_bytes(mesh: SkinnedMesh, motions: list[MotionClip], influences: int = 4,
         quats = _continuous(matrix_to_quaternion(bone_r))
         for b in range(nb):
             channel(2 + b, "rotation", quats[:, b], "VEC4")
+        for e in range(len(extra_joints)):
+            channel(3 + nb + 2 * e, "rotation", _continuous(matrix_to_quaternion(extra_r[:, e])), "VEC4")
         animations.append({"name": motion.name, "samplers": samplers, "channels": channels,
                            "extras": {"fps": float(motion.fps), "frames": frames, "source": str(motion.source)}})
 
@@ -361,13 +436,15 @@ def glb_bytes(mesh: SkinnedMesh, motions: list[MotionClip], influences: int = 4,
         "meshes": [{"name": mesh_name(mesh), "primitives": [{"attributes": attributes, "indices": indices, "material": 0, "mode": 4}]}],
         "materials": [{"name": "albedo", "pbrMetallicRoughness": {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0,
                                                                   "roughnessFactor": 0.8}, "doubleSided": True}],
-        "skins": [{"name": "skeleton", "inverseBindMatrices": ibm, "skeleton": 1, "joints": list(range(1, nb + 2))}],
+        "skins": [{"name": "skeleton", "inverseBindMatrices": ibm, "skeleton": 1,
+                   "joints": list(range(1, nb + 2)) + [3 + nb + 2 * e for e in range(len(extra_joints))]}],
         "animations": animations,
         "accessors": buf.accessors,
         "bufferViews": buf.views,
         "buffers": [{"byteLength": 0}],
         "extras": {"frame": "SPEC: y up, head +z, the animal's left +x", "influences": influences,
-                   "bone_names": list(skeleton.names), "joint_nodes": "skin joint 0 is the root, joint 1 + b bone b"},
+                   "bone_names": list(skeleton.names), "extra_joint_names": [x.name for x in extra_joints],
+                   "joint_nodes": "skin joint 0 is the root, joint 1 + b bone b, joint 1 + B + e extra joint e (node 3 + B + 2e)"},
     }
     binary = buf.blob()
     doc["buffers"][0]["byteLength"] = len(binary)

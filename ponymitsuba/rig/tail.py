@@ -39,6 +39,20 @@ class TailStrand:
     attachment: np.ndarray  # [3] rest position where the strand leaves the body (the tail bone's pivot)
     along: np.ndarray | None = None  # [S] geodesic share of the way from the attachment (0) to the tip (1); None: unknown
 
+    def mask(self, count: int) -> torch.Tensor:
+        """bool [count]: True on the strand's vertices of a mesh with `count` vertices."""
+        found = torch.zeros(count, dtype=torch.bool)
+        found[torch.as_tensor(self.vertices, dtype=torch.long)] = True
+        return found
+
+
+def hanging_tail_strand(instance) -> TailStrand | None:
+    """The strand `fit` binds to the tail bone alone (`FitConfig.tail_strand`) on an `Instance`'s cleaned rest
+    mesh: `find_tail_strand`'s where the skeleton's tail hangs (`is_hanging_tail`), else None."""
+    if not is_hanging_tail(instance.skeleton):
+        return None
+    return find_tail_strand(instance.rest_vertices.detach().numpy(), np.asarray(instance.mesh.faces))
+
 
 def find_tail_strand(vertices: np.ndarray, faces: np.ndarray, band: float = 0.06, widen: float = 2.0, min_rings: int = 5) -> TailStrand | None:
     """The thin protrusion that ends at the rear-most vertex (the tail's tip), or None.

@@ -5,7 +5,7 @@ points to."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from ponymitsuba.errors import InputError
 from ponymitsuba.scenes.pbr import PbrOptions
@@ -15,6 +15,9 @@ LEG_SIDE_COST = ("cost",)
 """`FitConfig.leg_side_kind` beside the image distances: the frames' whole search cost."""
 LEG_SIDE_SETTLES = ("all", "pair")
 STRAND_MAX_ANGLE_DEG = 150.0
+BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False, "rgb_level": None,
+                              "strand_tail_side": False, "tail_strand": False, "tail_bend_deg": 0.0}
+"""`FitConfig` fields whose default is not what the fit did before the field existed: the value that did."""
 """The tail bone's flexion range of a fit that binds a hanging tail's strand (`FitConfig.tail_max_angle_deg` None)."""
 
 
@@ -285,6 +288,15 @@ class FitConfig:
     atomics are not ordered by it)."""
     video_fps: float = 10.0
     """Frame rate of overlays.mp4."""
+
+    @classmethod
+    def from_record(cls, record: dict) -> FitConfig:
+        """The config a fit recorded (poses.json's "config"): a field it lacks (added since) at the value that
+        behaves as the fit did before the field existed (`BEHAVIOUR_BEFORE_THE_FIELD`, else its default); unknown
+        fields (removed since) and the render options' nested `pbr` group (which chose no geometry) left out."""
+        known = {f.name for f in fields(cls)} - {"pbr"}
+        before = {k: v for k, v in BEHAVIOUR_BEFORE_THE_FIELD.items() if k not in record}
+        return cls(**before, **{k: v for k, v in record.items() if k in known})
 
     def validate(self) -> None:
         for name in ("resolution", "coarse_resolution", "hypotheses", "restarts"):

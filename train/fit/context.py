@@ -108,12 +108,9 @@ class FitContext:
 
         landmarks = landmark_vertices(self.rest.detach().numpy())
         self.end_vertices = torch.tensor([landmarks[NAMES.index(name)] for name in TIP_LANDMARKS], dtype=torch.long)
-        self.tail_strand = None
-        if self.cfg.tail_strand:
-            from ponymitsuba.rig.tail import find_tail_strand, is_hanging_tail
+        from ponymitsuba.rig.tail import hanging_tail_strand
 
-            if is_hanging_tail(self.instance.skeleton):
-                self.tail_strand = find_tail_strand(self.rest.detach().numpy(), self.faces.numpy())
+        self.tail_strand = hanging_tail_strand(self.instance) if self.cfg.tail_strand else None
 
     @property
     def tail_max_angle_deg(self) -> float:

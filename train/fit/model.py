@@ -33,8 +33,7 @@ class ClipModel(torch.nn.Module):
         self.rig.joint_offsets.requires_grad_(refine)
         self.tail_strand = None  # bool [V]: the fit mesh's vertices bound to the tail bone alone (`rig.tail`)
         if tail_strand is not None:  # a `rig.tail.TailStrand`: the tail bone pivots where the strand leaves the body
-            self.tail_strand = torch.zeros(len(instance.rest_vertices), dtype=torch.bool)
-            self.tail_strand[torch.as_tensor(tail_strand.vertices)] = True
+            self.tail_strand = tail_strand.mask(len(instance.rest_vertices))
             self.rig.base_joints[int(instance.skeleton.bones[TAIL_TIP][0])] = torch.as_tensor(tail_strand.attachment, dtype=self.rig.base_joints.dtype)
         self.tail_bend, self.tail_bend_raw = None, None  # the strand's second joint (`FitConfig.tail_bend_deg`) and its raw angles [T, 2]
         self.tail_bend_range = math.radians(float(tail_bend_deg))
