@@ -455,9 +455,11 @@ def test_a_fit_of_a_hanging_tail_exports_its_strand_and_bend(horse_fit_instance,
     moved = np.linalg.norm(posed_input - unbent, axis=-1).max(0)[bent]
     assert moved.max() / size > 0.05  # the bend moves the tail's far part visibly
     for t in range(frames):
-        posed, _ = skin_glb(data_glb, 0, t / 10.0)
+        posed, info = skin_glb(data_glb, 0, t / 10.0)
         assert np.abs(posed[bent] - posed_input[t][bent]).max() / size < 1e-5
         assert np.abs(posed - posed_input[t]).max() / size < TRUNCATION_BOUND
+    empty = info["weights"] == 0  # the strand's vertices use 1-2 of their 4 slots: the rest name joint 0 (glTF 3.7.3.1)
+    assert empty.sum() > bent.sum() and (info["joints"][empty] == 0).all()
 
 
 def test_generate_output_exports_its_own_posed_meshes(tmp_path):
