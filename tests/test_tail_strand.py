@@ -195,7 +195,7 @@ def test_the_fit_bends_the_strand_to_a_hooked_target_tail(horse_strand):
     with torch.no_grad():
         model.root_rotation[:, 1] = math.pi / 2
         model.articulation[:, TAIL_TIP, 0] = 0.6
-        model.tail_bend_raw[:, 0] = torch.atanh(torch.deg2rad(truth) / model.tail_bend_range)
+        model.tail_bend_raw[:, 0] = torch.atanh(torch.deg2rad(truth) / model.tail_bend_range) / model.tail_bend_multiplier
         targets = _mask_targets(render_clip(ctx, model, model.vertices(ctx.rest), resolution, False, seed=1)[..., 3])
         model.tail_bend_raw.zero_()
     optimiser = torch.optim.Adam([model.tail_bend_raw], lr=0.1)
@@ -211,11 +211,12 @@ def test_the_fit_bends_the_strand_to_a_hooked_target_tail(horse_strand):
     assert np.mean(losses[-5:]) < np.mean(losses[:5]), losses
 
 
-def test_the_bend_range_and_the_smoothness_weight_are_validated():
+def test_the_bend_range_rate_and_the_smoothness_weight_are_validated():
     from ponymitsuba.errors import InputError
     from ponymitsuba.train.fit import FitConfig
 
     FitConfig(tail_bend_deg=0.0).validate()
-    for bad in ({"tail_bend_deg": -5.0}, {"tail_bend_deg": 200.0}, {"tail_bend_deg": float("nan")}, {"smooth_weight": -1.0}, {"smooth_weight": float("inf")}):
+    for bad in ({"tail_bend_deg": -5.0}, {"tail_bend_deg": 200.0}, {"tail_bend_deg": float("nan")}, {"smooth_weight": -1.0}, {"smooth_weight": float("inf")},
+                {"tail_bend_multiplier": 0.0}, {"tail_bend_multiplier": float("nan")}):
         with pytest.raises(InputError, match=next(iter(bad))):
             FitConfig(**bad).validate()

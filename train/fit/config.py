@@ -164,6 +164,11 @@ class FitConfig:
     degrees, fitted with the articulation (under its smoothness and regulariser) and written into the meshes.
     A strand bound to the tail bone alone keeps the rest mesh's tail shape, and a gallop's streaming tail
     hooks down at its tip in some frames (docs/experiments/2026-12-24-fit-smoothness-tail-bend.md). 0: a rigid strand."""
+    tail_bend_multiplier: float = 1.0
+    """Factor of the bend's raw values before their tanh (angle = `tail_bend_deg` tanh(factor raw)). The bend is
+    in the articulation's Adam group, whose rate (`articulation_lr_scale`) makes up for the bones' constraint
+    map scaling its raw values by 0.1 (`constrain_articulation`); at 1 the bend turns up to 10 times faster a
+    step than a bone does, at 0.1 at the bones' pace."""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     polish_steps: int = 0
@@ -309,6 +314,8 @@ class FitConfig:
         for name in ("lr", "fine_lr"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
+        if not (self.tail_bend_multiplier > 0 and math.isfinite(self.tail_bend_multiplier)):
+            raise InputError(f"fit: tail_bend_multiplier must be positive, got {self.tail_bend_multiplier}")
         if not (0.0 <= self.tail_bend_deg <= 180.0):
             raise InputError(f"fit: tail_bend_deg must be in [0, 180] (0: a rigid tail strand), got {self.tail_bend_deg}")
         if not (self.smooth_weight >= 0 and math.isfinite(self.smooth_weight)):

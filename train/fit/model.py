@@ -16,7 +16,8 @@ class ClipModel(torch.nn.Module):
     and (`roughness` given: the "pbr" fit with the principled BSDF) the BSDF's roughness."""
 
     def __init__(self, instance, frames: int, refine: bool, proportions: bool, max_angle_deg: float = 60.0, roughness: float | None = None,
-                 tail_strand=None, tail_max_angle_deg: float | None = None, symmetric_rig: bool = False, tail_bend_deg: float = 0.0):
+                 tail_strand=None, tail_max_angle_deg: float | None = None, symmetric_rig: bool = False, tail_bend_deg: float = 0.0,
+                 tail_bend_multiplier: float = 1.0):
         from ponymitsuba.rig.refine import RigRefinement
         from ponymitsuba.rig.skeleton import TAIL_TIP
 
@@ -37,6 +38,7 @@ class ClipModel(torch.nn.Module):
             self.rig.base_joints[int(instance.skeleton.bones[TAIL_TIP][0])] = torch.as_tensor(tail_strand.attachment, dtype=self.rig.base_joints.dtype)
         self.tail_bend, self.tail_bend_raw = None, None  # the strand's second joint (`FitConfig.tail_bend_deg`) and its raw angles [T, 2]
         self.tail_bend_range = math.radians(float(tail_bend_deg))
+        self.tail_bend_multiplier = float(tail_bend_multiplier)  # raw -> angle: range tanh(multiplier raw)
         if tail_strand is not None and tail_bend_deg > 0:
             from ponymitsuba.rig.tail import strand_bend
 
@@ -69,7 +71,7 @@ class ClipModel(torch.nn.Module):
 
     def tail_bend_angles(self) -> torch.Tensor | None:
         """[T, 2] radians (flexion, side) of the tail strand's bend, each within `FitConfig.tail_bend_deg`; None without one."""
-        return None if self.tail_bend_raw is None else self.tail_bend_range * torch.tanh(self.tail_bend_raw)
+        return None if self.tail_bend_raw is None else self.tail_bend_range * torch.tanh(self.tail_bend_multiplier * self.tail_bend_raw)
 
     def lights(self):
         from ponymitsuba.render import Lights

@@ -187,7 +187,7 @@ class _Run:
         model = ClipModel(self.ctx.instance, self.ctx.frames, self.cfg.refine_rig, self.ctx.proportions, self.cfg.max_angle_deg,
                           roughness=self.cfg.pbr.roughness if self.cfg.fits_roughness else None, tail_strand=self.ctx.tail_strand,
                           tail_max_angle_deg=self.ctx.tail_max_angle_deg, symmetric_rig=self.cfg.symmetric_rig,
-                          tail_bend_deg=self.cfg.tail_bend_deg)
+                          tail_bend_deg=self.cfg.tail_bend_deg, tail_bend_multiplier=self.cfg.tail_bend_multiplier)
         with torch.no_grad():
             model.root_rotation.copy_(root_rotation)
             model.root_translation.copy_(root_translation)
