@@ -168,7 +168,8 @@ class FitConfig:
     """Factor of the bend's raw values before their tanh (angle = `tail_bend_deg` tanh(factor raw)). The bend is
     in the articulation's Adam group, whose rate (`articulation_lr_scale`) makes up for the bones' constraint
     map scaling its raw values by 0.1 (`constrain_articulation`); at 1 the bend turns up to 10 times faster a
-    step than a bone does, at 0.1 at the bones' pace."""
+    step than a bone does, at 0.1 at the bones' pace (one seed on the horse clips: visible PCK 0.877 against 0.866,
+    docs/experiments/2026-12-25-fit-search-smoothness-and-seeds.md; not the default until more seeds say so)."""
     fine_steps: int = 120
     """Adam steps of the fine stage."""
     polish_steps: int = 0
