@@ -386,19 +386,6 @@ def test_fit_folder_rebuilds_the_fitted_rig(tmp_path):
     assert np.abs(posed - posed_input[2]).max() / size < TRUNCATION_BOUND
 
 
-@pytest.fixture(scope="module")
-def horse_fit_instance(data_dir, tmp_path_factory):
-    """(the real horse's rest mesh file, its fit instance as `fit` prepares it at the defaults)."""
-    from ponymitsuba.mesh.io import save_mesh
-    from ponymitsuba.mesh.types import TriMesh
-    from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
-
-    data = np.load(data_dir / "horse_gallop" / "horse_gallop.npz")
-    mesh_path = tmp_path_factory.mktemp("horse") / "horse_rest.ply"
-    save_mesh(mesh_path, TriMesh(data["rest_vertices"], data["faces"]))
-    return mesh_path, prepare_fit_instance(str(mesh_path), FitConfig())[0]
-
-
 @pytest.mark.parametrize("log_scale", [(0.0, 0.0, 0.0), (0.06, -0.04, 0.03)], ids=["mesh-proportions", "stretched"])
 def test_a_fit_of_a_hanging_tail_exports_its_strand_and_bend(horse_fit_instance, tmp_path, log_scale):
     """The real horse (a hanging tail): its fit binds the tail strand to the tail bone alone and bends it per

@@ -11,16 +11,9 @@ from ponymitsuba.rig.tail import find_tail_strand, strand_weights
 
 
 @pytest.fixture(scope="module")
-def horse_strand(data_dir, tmp_path_factory):
+def horse_strand(horse_fit_instance):
     """The real horse's fit instance (as `fit` prepares it) and its tail strand."""
-    from ponymitsuba.mesh.io import save_mesh
-    from ponymitsuba.mesh.types import TriMesh
-    from ponymitsuba.train.fit import FitConfig, prepare_fit_instance
-
-    data = np.load(data_dir / "horse_gallop" / "horse_gallop.npz")
-    path = tmp_path_factory.mktemp("horse") / "horse_rest.ply"
-    save_mesh(path, TriMesh(data["rest_vertices"], data["faces"]))
-    instance, _ = prepare_fit_instance(str(path), FitConfig())
+    _, instance = horse_fit_instance
     return instance, find_tail_strand(np.asarray(instance.rest_vertices), np.asarray(instance.mesh.faces))
 
 

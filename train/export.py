@@ -202,6 +202,13 @@ def _fit_mesh(doc: dict, poses: Path) -> tuple[SkinnedMesh, np.ndarray | None]:
     return _with_tail_bend(animal, instance, strand, scale, bends, poses)
 
 
+def _fit_animal(doc: dict, poses: Path, clips: list[MotionClip]) -> tuple[SkinnedMesh, Path | None, list[MotionClip]]:
+    """(the fitted animal, the first of the fit's posed meshes (the vertex-count check), `clips` with its tail bend)."""
+    animal, bend = _fit_mesh(doc, poses)
+    written = next(iter(sorted((poses.parent / "meshes").glob("*.ply"))), None)
+    return animal, written, [replace(c, extra_rotations=bend) for c in clips]
+
+
 def _with_tail_bend(animal: SkinnedMesh, instance, strand, scale: np.ndarray, bends: list, poses: Path) -> tuple[SkinnedMesh, np.ndarray]:
     """`animal` (the fit's input mesh, strand bound) with the fit's tail bend (`rig.tail.StrandBend`) as an extra joint
     under the tail bone, and its rotation per frame from the fit's (flexion, side) degrees `bends` [T][2].
@@ -297,15 +304,13 @@ def export_glb(source: str | os.PathLike | None = None, out: str | os.PathLike |
         same = kind == "fit" and isinstance(doc.get("mesh"), str) and (
             doc["mesh"] == mesh or (builtin_seed(mesh) is None and Path(doc["mesh"]).resolve() == Path(mesh).resolve()))
         if same:
-            (animal, bend), written = _fit_mesh(doc, path), next(iter(sorted((path.parent / "meshes").glob("*.ply"))), None)
-            clips = [replace(c, extra_rotations=bend) for c in clips]
+            animal, written, clips = _fit_animal(doc, path, clips)
         else:
             animal = user_mesh(prepare_instance(mesh, skinning="public"), name=mesh)
     elif kind == "gait":
         raise InputError("a gait motion file has no animal of its own: pass --mesh MESH (or builtin) with --motion", path)
     elif kind == "fit":
-        (animal, bend), written = _fit_mesh(doc, path), next(iter(sorted((path.parent / "meshes").glob("*.ply"))), None)
-        clips = [replace(c, extra_rotations=bend) for c in clips]
+        animal, written, clips = _fit_animal(doc, path, clips)
     else:
         animal = _motions_mesh(doc, path)
         first = (doc["motions"][0] or {}).get("meshes") if isinstance(doc["motions"][0], dict) else None

@@ -15,10 +15,10 @@ LEG_SIDE_COST = ("cost",)
 """`FitConfig.leg_side_kind` beside the image distances: the frames' whole search cost."""
 LEG_SIDE_SETTLES = ("all", "pair")
 STRAND_MAX_ANGLE_DEG = 150.0
+"""The tail bone's flexion range of a fit that binds a hanging tail's strand (`FitConfig.tail_max_angle_deg` None)."""
 BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False, "rgb_level": None,
                               "strand_tail_side": False, "tail_strand": False, "tail_bend_deg": 0.0}
 """`FitConfig` fields whose default is not what the fit did before the field existed: the value that did."""
-"""The tail bone's flexion range of a fit that binds a hanging tail's strand (`FitConfig.tail_max_angle_deg` None)."""
 
 
 @dataclass
