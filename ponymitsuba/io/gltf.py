@@ -69,6 +69,10 @@ class ExtraJoint:
     pivot: np.ndarray
     stretch: np.ndarray | None = None
 
+    def stretch_per_axis(self) -> np.ndarray:
+        """The stretch [3] as float64, ones where none is given."""
+        return np.ones(3) if self.stretch is None else np.asarray(self.stretch, dtype=np.float64)
+
 
 @dataclass
 class SkinnedMesh:
@@ -234,7 +238,7 @@ def _check_mesh(mesh: SkinnedMesh) -> tuple[np.ndarray, ...]:
     nb = mesh.skeleton.num_bones
     for e, extra in enumerate(mesh.extra_joints):
         pivot = np.asarray(extra.pivot, dtype=np.float64)
-        stretch = np.ones(3) if extra.stretch is None else np.asarray(extra.stretch, dtype=np.float64)
+        stretch = extra.stretch_per_axis()
         if not 0 <= int(extra.parent) < nb or pivot.shape != (3,) or not np.isfinite(pivot).all():
             raise InputError(f"extra joint {e} ({extra.name}): its parent must be a bone 0..{nb - 1} and its pivot a finite [3], "
                              f"got parent {extra.parent} and pivot shape {pivot.shape}", name)
@@ -381,7 +385,7 @@ def glb_bytes(mesh: SkinnedMesh, motions: list[MotionClip], influences: int = 4,
         attributes[f"WEIGHTS_{s}"] = buf.add(slot_weights, _FLOAT, "VEC4", _ARRAY_BUFFER)
     indices = buf.add(f.reshape(-1).astype(np.uint32), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER, bounds=True)
     # an extra joint's frame node: translate(pivot) D under the parent's rest frame A_p (the module docstring)
-    stretches = [np.diag(np.ones(3) if x.stretch is None else np.asarray(x.stretch, dtype=np.float64)) for x in extra_joints]
+    stretches = [np.diag(x.stretch_per_axis()) for x in extra_joints]
     extra_frames = [np.linalg.inv(rig["frames"][int(x.parent)]) @ _translation(x.pivot) @ _linear(d) for x, d in zip(extra_joints, stretches)]
     extra_bind = [_linear(np.linalg.inv(d)) @ _translation(-np.asarray(x.pivot, dtype=np.float64)) for x, d in zip(extra_joints, stretches)]
     ibm = buf.add(_column_major(np.concatenate([rig["inverse_bind"], np.reshape(extra_bind, (-1, 4, 4))])), _FLOAT, "MAT4")
