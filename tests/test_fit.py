@@ -825,6 +825,28 @@ def test_library_motions_rank_the_motion_a_clip_was_posed_with_first(tmp_path):
     assert len({(m["gait"], m["lead"], m["phase0"], m["phase_step"]) for _, m in motions}) == 3
 
 
+def test_library_motions_offer_a_gait_whose_leads_pose_alike_once(tmp_path):
+    """The walk and the trot pose alike in both leads: on a walk the best motions are distinct
+    poses (the old search gave each walk motion twice, in its right and its left lead)."""
+    import torch
+
+    from ponymitsuba.train.fit import library_motions, pose_library
+
+    run_video(VideoConfig(gait="walk", frames=3, resolution=96, spp=4, seed=3), tmp_path / "clip")
+    model, ctx, _ = _ground_truth_start(tmp_path / "clip", 64)
+    targets = ctx.fine
+    library = pose_library(model.instance.skeleton)  # [G, L, P, 20, 3]
+    assert torch.equal(library[0, 0], library[0, 1]) and not torch.equal(library[2, 0], library[2, 1])  # walk alike, gallop not
+    with torch.no_grad():
+        model.articulation.zero_()
+    motions = library_motions(ctx, model, targets, seed=4, count=4)
+    assert len(motions) == 4
+    for i in range(len(motions)):
+        for j in range(i):
+            assert not torch.equal(motions[i][0], motions[j][0]), (motions[i][1], motions[j][1])
+    assert all(info["lead"] == "right" for _, info in motions if info["gait"] in ("walk", "trot"))
+
+
 def test_the_search_mesh_is_a_decimated_subset_of_the_fit_mesh():
     import torch
 

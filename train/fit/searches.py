@@ -414,26 +414,32 @@ def library_motions(ctx: FitContext, model: ClipModel, targets: Targets, seed: i
     a phase at frame 0 and a phase step per frame (the cycle run forwards or backwards at up to
     3/24 of a cycle per frame), so the legs start in a temporally coherent pose near the right
     basin (legs far from their pose sit in another one). Motions of one gait and lead differ in
-    their phase or its step."""
+    their phase or its step; a gait whose two leads pose alike is offered once, as its right lead."""
     frames = model.articulation.shape[0]
     library = model.to_raw(pose_library(model.instance.skeleton))  # [G, L, P, 20, 3] raw
-    flat = library.reshape(-1, *library.shape[-2:])
+    # A gait whose lead changes nothing (the walk, the trot) would offer each of its motions twice: one
+    # candidate slot of `FitConfig.library_motions` spent on a copy, and a third of the scoring.
+    distinct = [(g, lead) for g in range(library.shape[0]) for lead in range(library.shape[1])
+                if not any(torch.equal(library[g, lead], library[g, other]) for other in range(lead))]
+    poses = torch.stack([library[g, lead] for g, lead in distinct])  # [D, P, 20, 3]
+    flat = poses.reshape(-1, *poses.shape[-2:])
     current = model.articulation.detach()
     candidates = torch.cat([current[None], flat[:, None].expand(-1, *current.shape)])  # [1 + poses, T, 20, 3]
     costs = frame_costs(ctx, model, targets, seed, candidates, chunk=chunk)  # per pose: [T] image loss
-    keep_cost, pose_costs = float(costs[0].sum()), costs[1:].reshape(*library.shape[:3], frames)  # [G, L, P, T]
-    phases = library.shape[2]
+    keep_cost, pose_costs = float(costs[0].sum()), costs[1:].reshape(*poses.shape[:2], frames)  # [D, P, T]
+    phases = poses.shape[1]
     t = torch.arange(frames)
     phase_steps, phase0s = torch.arange(-3, 4), torch.arange(phases)
     index = (phase0s[None, :, None] + phase_steps[:, None, None] * t) % phases  # [S, P, T]: each motion's phase per frame
-    totals = pose_costs[:, :, index, t].sum(-1)  # [G, L, S, P]
+    totals = pose_costs[:, index, t].sum(-1)  # [D, S, P]
     motions = []
     for flat in torch.argsort(totals.flatten())[: max(1, count)].tolist():
-        g, lead, s, phase0 = np.unravel_index(flat, totals.shape)
-        value = float(totals[g, lead, s, phase0])
+        d, s, phase0 = np.unravel_index(flat, totals.shape)
+        value = float(totals[d, s, phase0])
         if value >= keep_cost:
             break
+        g, lead = distinct[d]
         info = {"adopted": True, "gait": LIBRARY_GAITS[g], "lead": LIBRARY_LEADS[lead], "phase0": int(phase0) / phases,
                 "phase_step": int(phase_steps[s]) / phases, "loss": value / frames, "rest_loss": keep_cost / frames}
-        motions.append((library[g, lead, index[s, phase0]], info))
+        motions.append((poses[d, index[s, phase0]], info))
     return motions
