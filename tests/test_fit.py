@@ -208,7 +208,7 @@ def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypat
     written = json.loads((tmp_path / "restarts" / "poses.json").read_text())
     assert written["config"]["seed"] == 5 and written["config"]["restarts"] == 3  # the user's config
     np.testing.assert_allclose([f["root_pose"]["axis_angle"] for f in written["frames"]], runs[chosen][1].numpy(), atol=1e-6)
-    for bad in ({"restarts": 0}, {"library_motions": 0}, {"propagate_reach": -1}):
+    for bad in ({"restarts": 0}, {"library_motions": 0}, {"propagate_reach": -1}, {"library_phases": 1}, {"library_max_step": 0.6}):
         with pytest.raises(InputError, match=next(iter(bad))):
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
 
@@ -845,6 +845,14 @@ def test_library_motions_offer_a_gait_whose_leads_pose_alike_once(tmp_path):
         for j in range(i):
             assert not torch.equal(motions[i][0], motions[j][0]), (motions[i][1], motions[j][1])
     assert all(info["lead"] == "right" for _, info in motions if info["gait"] in ("walk", "trot"))
+    # a library of 12 phases run at up to a quarter cycle a frame: its motions' phases and steps on that grid
+    from dataclasses import replace
+
+    ctx.cfg = replace(ctx.cfg, library_phases=12, library_max_step=0.25)
+    coarse = library_motions(ctx, model, targets, seed=4, count=20)
+    assert len(coarse) == 20
+    assert all(round(info["phase0"] * 12, 6) % 1 == 0 and abs(info["phase_step"]) <= 3 / 12 + 1e-9 for _, info in coarse)
+    assert any(abs(info["phase_step"]) == 3 / 12 for _, info in coarse), [info for _, info in coarse]
 
 
 def test_the_search_mesh_is_a_decimated_subset_of_the_fit_mesh():

@@ -68,6 +68,13 @@ class FitConfig:
     library_motions: int = 2
     """Gait library motions tried per start (heading and twin), the best-matching first: each is
     its own candidate (`searches.library_motions`)."""
+    library_phases: int = 24
+    """Phases of each gait's cycle in the gait library (`searches.pose_library`), evenly spaced: a library
+    motion's phase at frame 0 and its step a frame are whole multiples of one."""
+    library_max_step: float = 0.125
+    """The fastest a library motion runs through its cycle, in cycles a frame either way (the steps are the
+    whole phases up to it). The built-in gaits at 10 frames a second take 0.08-0.12 (walk), 0.12-0.17
+    (trot) and 0.18-0.24 (gallop) cycles a frame."""
     pose_library: bool = True
     """Start each candidate from the gait library's motion (walk, trot or gallop, either lead, a
     phase and a phase rate) that matches the clip best, when it beats the rest pose."""
@@ -350,6 +357,10 @@ class FitConfig:
             raise InputError(f"fit: leg_side_settle must be one of {LEG_SIDE_SETTLES}, got {self.leg_side_settle!r}")
         if int(self.library_motions) < 1:
             raise InputError(f"fit: library_motions must be >= 1, got {self.library_motions}")
+        if int(self.library_phases) < 2:
+            raise InputError(f"fit: library_phases must be >= 2, got {self.library_phases}")
+        if not 0.0 <= self.library_max_step <= 0.5:
+            raise InputError(f"fit: library_max_step must be in [0, 0.5] cycles a frame, got {self.library_max_step}")
         if self.search_faces is not None and int(self.search_faces) < 100:
             raise InputError(f"fit: search_faces must be None or >= 100, got {self.search_faces}")
         for name in ("max_angle_deg", "tail_max_angle_deg"):

@@ -412,11 +412,12 @@ def library_motions(ctx: FitContext, model: ClipModel, targets: Targets, seed: i
     """The gait library's motions that match the clip best and beat the current articulation, at
     most `count`, best first: (raw articulation [T, 20, 3], what it is). A motion is a gait, a lead,
     a phase at frame 0 and a phase step per frame (the cycle run forwards or backwards at up to
-    3/24 of a cycle per frame), so the legs start in a temporally coherent pose near the right
-    basin (legs far from their pose sit in another one). Motions of one gait and lead differ in
+    `FitConfig.library_max_step` cycles a frame, in whole phases of `library_phases`), so the legs
+    start in a temporally coherent pose near the right basin (legs far from their pose sit in
+    another one). Motions of one gait and lead differ in
     their phase or its step; a gait whose two leads pose alike is offered once, as its right lead."""
     frames = model.articulation.shape[0]
-    library = model.to_raw(pose_library(model.instance.skeleton))  # [G, L, P, 20, 3] raw
+    library = model.to_raw(pose_library(model.instance.skeleton, int(ctx.cfg.library_phases)))  # [G, L, P, 20, 3] raw
     # A gait whose lead changes nothing (the walk, the trot) would offer each of its motions twice: one
     # candidate slot of `FitConfig.library_motions` spent on a copy, and a third of the scoring.
     distinct = [(g, lead) for g in range(library.shape[0]) for lead in range(library.shape[1])
@@ -429,7 +430,8 @@ def library_motions(ctx: FitContext, model: ClipModel, targets: Targets, seed: i
     keep_cost, pose_costs = float(costs[0].sum()), costs[1:].reshape(*poses.shape[:2], frames)  # [D, P, T]
     phases = poses.shape[1]
     t = torch.arange(frames)
-    phase_steps, phase0s = torch.arange(-3, 4), torch.arange(phases)
+    fastest = int(math.floor(float(ctx.cfg.library_max_step) * phases + 1e-9))  # whole phases a frame
+    phase_steps, phase0s = torch.arange(-fastest, fastest + 1), torch.arange(phases)
     index = (phase0s[None, :, None] + phase_steps[:, None, None] * t) % phases  # [S, P, T]: each motion's phase per frame
     totals = pose_costs[:, index, t].sum(-1)  # [D, S, P]
     motions = []
