@@ -414,8 +414,8 @@ def library_motions(ctx: FitContext, model: ClipModel, targets: Targets, seed: i
     a phase at frame 0 and a phase step per frame (the cycle run forwards or backwards at up to
     `FitConfig.library_max_step` cycles a frame, in whole phases of `library_phases`), so the legs
     start in a temporally coherent pose near the right basin (legs far from their pose sit in
-    another one). Motions of one gait and lead differ in
-    their phase or its step; a gait whose two leads pose alike is offered once, as its right lead."""
+    another one). Motions of one gait and lead differ in their phase or its step; a gait whose two
+    leads pose alike is offered once, as its right lead."""
     frames = model.articulation.shape[0]
     library = model.to_raw(pose_library(model.instance.skeleton, int(ctx.cfg.library_phases)))  # [G, L, P, 20, 3] raw
     # A gait whose lead changes nothing (the walk, the trot) would offer each of its motions twice: one
