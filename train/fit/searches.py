@@ -435,8 +435,8 @@ def library_motions(ctx: FitContext, model: ClipModel, targets: Targets, seed: i
     index = (phase0s[None, :, None] + phase_steps[:, None, None] * t) % phases  # [S, P, T]: each motion's phase per frame
     totals = pose_costs[:, index, t].sum(-1)  # [D, S, P]
     motions = []
-    for flat in torch.argsort(totals.flatten())[: max(1, count)].tolist():
-        d, s, phase0 = np.unravel_index(flat, totals.shape)
+    for ranked in torch.argsort(totals.flatten())[: max(1, count)].tolist():
+        d, s, phase0 = np.unravel_index(ranked, totals.shape)
         value = float(totals[d, s, phase0])
         if value >= keep_cost:
             break
