@@ -171,13 +171,15 @@ def test_summarise_hand_computed():
 
 def test_markdown_table_hand_made_rows():
     """Two hand-made rows: scores to 3 decimals, seconds whole in the rows and the summary, the RGB
-    weight last ("-" where the fit did not calibrate it)."""
+    weight ("-" where the fit did not calibrate it), the camera's elevation last (fit / clip; "-" where
+    the fit did not log it)."""
     figures = {"mask_iou": 0.9, "pck_all": 0.8, "pck_visible": 0.75, "leg_swap_rate": 0.1, "pck_legs": 0.7, "pck_tail": 1.0}
-    rows = [{"clip": "walk", **figures, "seconds": 171.936, "phase_seconds": {"coarse": 20.4}, "pair_swaps": {"front": "01", "back": "00"}, "rgb_weight": 8.0731},
+    rows = [{"clip": "walk", **figures, "seconds": 171.936, "phase_seconds": {"coarse": 20.4}, "pair_swaps": {"front": "01", "back": "00"}, "rgb_weight": 8.0731,
+             "elevation": 10.0, "fit_elevation": 7.349},
             {"clip": "trot", **figures, "seconds": 200.2, "phase_seconds": {"coarse": 30.6}, "pair_swaps": {"front": "00", "back": "10"}}]
     table = bench_fit.markdown_table({"rows": rows, "summary": bench_fit.summarise(rows)}).splitlines()
-    assert table[2] == "| walk | 0.900 | 0.800 | 0.750 | 0.100 | 0.700 | 1.000 | 172 | coarse 20 | 01 / 00 | 8.073 |"
-    assert table[3].endswith("| 200 | coarse 31 | 00 / 10 | - |")
-    assert table[4] == "| **min** | 0.900 | 0.800 | 0.750 | 0.100 | 0.700 | 1.000 | 172 | | | |"
+    assert table[2] == "| walk | 0.900 | 0.800 | 0.750 | 0.100 | 0.700 | 1.000 | 172 | coarse 20 | 01 / 00 | 8.073 | 7.3 / 10 |"
+    assert table[3].endswith("| 200 | coarse 31 | 00 / 10 | - | - |")
+    assert table[4] == "| **min** | 0.900 | 0.800 | 0.750 | 0.100 | 0.700 | 1.000 | 172 | | | | |"
     assert table[5].startswith("| **mean** |") and "| 186 |" in table[5]
     assert all(line.count("|") == table[0].count("|") for line in table)

@@ -51,6 +51,8 @@ def test_poses_project_the_written_meshes_onto_the_full_frame_masks(fitted):
     assert len(metrics["search"]["bone_search"]) == 3  # halfway and at the end of the coarse stage, after the fine stage
     assert 0 < sum(phases.values()) <= metrics["seconds"] + 0.05 * len(phases)
     assert len(list((root / "out" / "overlays").glob("*.png"))) == 3
+    elevations = metrics["search"]["camera_elevation_deg"]  # where the fit put the camera, per frame
+    assert len(elevations) == 3 and all(-90.0 <= e <= 90.0 for e in elevations)
 
 
 @pytest.mark.parametrize("finish", [False, True])
@@ -208,9 +210,43 @@ def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypat
     written = json.loads((tmp_path / "restarts" / "poses.json").read_text())
     assert written["config"]["seed"] == 5 and written["config"]["restarts"] == 3  # the user's config
     np.testing.assert_allclose([f["root_pose"]["axis_angle"] for f in written["frames"]], runs[chosen][1].numpy(), atol=1e-6)
-    for bad in ({"restarts": 0}, {"library_motions": 0}, {"propagate_reach": -1}, {"library_phases": 1}, {"library_max_step": 0.6}):
+    for bad in ({"restarts": 0}, {"library_motions": 0}, {"propagate_reach": -1}, {"library_phases": 1}, {"library_max_step": 0.6},
+                {"heading_elevation_deg": 91.0}):
         with pytest.raises(InputError, match=next(iter(bad))):
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
+
+
+@pytest.mark.parametrize("elevation", [0.0, 15.0, -30.0])
+def test_a_heading_root_is_its_yaw_seen_from_its_elevation_and_its_depth_twin_from_as_far_below(elevation):
+    """`heading_root`: a level camera looks down on the animal by the asked elevation (`camera_elevation_deg`),
+    for any yaw, and a camera pitched down by 25 degrees by 25 more: the yaw's pose turned about the
+    camera's right axis; elevation 0 is the plain yaw. The depth-flipped twin (`depth_flipped_root`) is
+    seen from as far below."""
+    import math
+
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from ponymitsuba.train.fit.context import _default_world_to_camera
+    from ponymitsuba.train.fit.model import camera_elevation_deg, depth_flipped_root
+    from ponymitsuba.train.fit.schedule import heading_root
+
+    level = _default_world_to_camera()
+    def turned(degrees: list[float]):
+        camera = level.copy()
+        pitch, yaw = (Rotation.from_euler(axis, angle, degrees=True).as_matrix() for axis, angle in zip("xy", degrees))
+        camera[:3, :3] = pitch @ yaw @ level[:3, :3]  # turned about the vertical, then pitched about its own right axis
+        return camera
+
+    for camera, pitch in ((level, 0.0), (turned([0.0, 40.0]), 0.0), (turned([25.0, 40.0]), 25.0)):
+        for yaw in (0.0, 1.0, 4.0):
+            root = heading_root(yaw, elevation, camera)[None]
+            assert camera_elevation_deg(root, camera) == pytest.approx([elevation + pitch], abs=1e-4)
+            assert camera_elevation_deg(depth_flipped_root(root, camera), camera) == pytest.approx([-elevation - pitch], abs=1e-4)
+    for yaw in (0.0, 1.0, 4.0):  # the yaw's pose, then turned about the camera's right axis (world x) alone
+        tilt = Rotation.from_rotvec(heading_root(yaw, elevation, level).numpy()) * Rotation.from_rotvec([0.0, yaw, 0.0]).inv()
+        assert tilt.as_rotvec() == pytest.approx([math.radians(elevation), 0.0, 0.0], abs=1e-6)
+    assert torch.allclose(heading_root(1.0, 0.0, level), torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
 
 
 def test_mirrored_legs_pose_the_mirror_image():

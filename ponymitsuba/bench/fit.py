@@ -147,6 +147,8 @@ def clip_scores(fit_dir: Path, clip_dir: Path) -> dict:
     row = {"mask_iou": scores["mask_iou"], "seconds": float(metrics["seconds"]), "phase_seconds": metrics["search"]["seconds"]}
     if "rgb_weight" in metrics["search"]:  # the RGB loss's weight as `FitConfig.rgb_level` calibrated it
         row["rgb_weight"] = metrics["search"]["rgb_weight"]["weight"]
+    if "camera_elevation_deg" in metrics["search"]:  # how far above the animal the fit put the camera, over the frames
+        row["fit_elevation"] = float(np.mean(metrics["search"]["camera_elevation_deg"]))
     if keypoints is not None:
         predicted, target, visible, boxes = (keypoints[k] for k in ("predicted", "target", "visible", "boxes"))
         every = np.ones_like(visible)
@@ -291,16 +293,17 @@ def _figure_cells(figure) -> str:
 
 def markdown_table(report: dict) -> str:
     """The per-clip rows and the summary as a Markdown table (phase seconds in the last column)."""
-    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase | front / back pair exchanged | RGB weight |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| clip | mask IoU | PCK all | PCK visible | leg swaps | PCK legs | PCK tail | seconds | seconds per phase | front / back pair exchanged | RGB weight | camera elevation: fit / clip |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     seeded = len({row["clip"] for row in report["rows"]}) < len(report["rows"])
     for row in report["rows"]:
         phases = ", ".join(f"{k} {v:.0f}" for k, v in row["phase_seconds"].items())
         name = f"{row['clip']} (seed {row['fit_seed']})" if seeded else row["clip"]
         pairs = " / ".join(row["pair_swaps"].get(k, "-") for k in ("front", "back")) if "pair_swaps" in row else "-"
-        lines.append(f"| {name} | " + _figure_cells(row.get) + f" | {phases} | {pairs} | {_cell(row.get('rgb_weight'))} |")
+        elevation = f"{row['fit_elevation']:.1f} / {row['elevation']:.0f}" if "fit_elevation" in row else "-"
+        lines.append(f"| {name} | " + _figure_cells(row.get) + f" | {phases} | {pairs} | {_cell(row.get('rgb_weight'))} | {elevation} |")
     for stat in ("min", "mean") + (("spread",) if seeded else ()):
-        lines.append(f"| **{stat}** | " + _figure_cells(lambda k: report["summary"].get(k, {}).get(stat)) + " | | | |")
+        lines.append(f"| **{stat}** | " + _figure_cells(lambda k: report["summary"].get(k, {}).get(stat)) + " | | | | |")
     return "\n".join(lines)
 
 

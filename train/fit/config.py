@@ -17,7 +17,8 @@ LEG_SIDE_SETTLES = ("all", "pair")
 STRAND_MAX_ANGLE_DEG = 150.0
 """The tail bone's flexion range of a fit that binds a hanging tail's strand (`FitConfig.tail_max_angle_deg` None)."""
 BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False, "rgb_level": None,
-                              "strand_tail_side": False, "tail_strand": False, "tail_bend_deg": 0.0}
+                              "strand_tail_side": False, "tail_strand": False, "tail_bend_deg": 0.0,
+                              "heading_elevation_deg": 0.0}
 """`FitConfig` fields whose default is not what the fit did before the field existed: the value that did."""
 
 
@@ -48,6 +49,17 @@ class FitConfig:
     tail wrong; 2,500 keeps it (docs/experiments/2026-12-23-fit-search-faces-2500.md)."""
     hypotheses: int = 8
     """Initial yaws tried, evenly spaced over 360 degrees."""
+    heading_elevation_deg: float = 15.0
+    """How far above the animal the headings start the camera (degrees): each heading's root is
+    its yaw, then tilted about the camera's horizontal axis so that the camera looks down on the
+    back by this much (videos of animals are filmed from above or level, rarely from below). A
+    walk or trot seen level casts the same silhouette with its legs' sides exchanged; seen from
+    above, the far legs' hooves sit higher in the image than the near legs', which tells the sides
+    apart, but a fit started level stays near level (its depth-flipped twin starts as far below)."""
+    flipped_keeps_elevation: bool = False
+    """Turn each depth-flipped candidate (`candidates`) back up to its heading's elevation: the
+    other side's hypothesis seen from above like its heading, instead of the exact mirror of the
+    heading's silhouette, seen from as far below."""
     hypothesis_steps: int = 20
     """Root-only steps per heading."""
     candidates: int = 2
@@ -324,6 +336,8 @@ class FitConfig:
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
         if not (self.tail_bend_multiplier > 0 and math.isfinite(self.tail_bend_multiplier)):
             raise InputError(f"fit: tail_bend_multiplier must be positive, got {self.tail_bend_multiplier}")
+        if not (-90.0 <= self.heading_elevation_deg <= 90.0):
+            raise InputError(f"fit: heading_elevation_deg must be in [-90, 90] (0: a level camera), got {self.heading_elevation_deg}")
         if not (0.0 <= self.tail_bend_deg <= 180.0):
             raise InputError(f"fit: tail_bend_deg must be in [0, 180] (0: a rigid tail strand), got {self.tail_bend_deg}")
         if not (self.smooth_weight >= 0 and math.isfinite(self.smooth_weight)):

@@ -142,6 +142,31 @@ def depth_flipped_root(root_rotation: torch.Tensor, world_to_camera: np.ndarray)
     return torch.tensor(Rotation.from_matrix(flipped).as_rotvec(), dtype=root_rotation.dtype)
 
 
+def tilted_root(root_rotation: torch.Tensor, degrees, world_to_camera: np.ndarray) -> torch.Tensor:
+    """Axis-angle root rotations [T, 3] turned by `degrees` (a number or [T]) about the camera's right
+    axis, the animal's up towards the camera: for a pose without roll, its `camera_elevation_deg`
+    rises by as much."""
+    from scipy.spatial.transform import Rotation
+
+    right = np.asarray(world_to_camera, dtype=np.float64)[0, :3]  # the camera's x axis, in world space
+    angles = np.broadcast_to(np.radians(np.asarray(degrees, dtype=np.float64)), (root_rotation.shape[0],))
+    tilt = Rotation.from_rotvec(angles[:, None] * right / np.linalg.norm(right))
+    turned = tilt * Rotation.from_rotvec(root_rotation.detach().double().numpy())
+    return torch.tensor(turned.as_rotvec(), dtype=root_rotation.dtype)
+
+
+def camera_elevation_deg(root_rotation: torch.Tensor, world_to_camera: np.ndarray) -> np.ndarray:
+    """Per frame [T], how far above the animal the camera looks down on it (degrees; negative: from
+    below): the angle between the posed animal's up axis and the camera's image plane, signed
+    positive where the up axis leans towards the camera. `schedule.heading_root` starts it at
+    `FitConfig.heading_elevation_deg`; `depth_flipped_root` negates it."""
+    from scipy.spatial.transform import Rotation
+
+    towards_camera = -np.asarray(world_to_camera, dtype=np.float64)[2, :3]  # minus the camera's z (viewing) axis, in world space
+    up = Rotation.from_rotvec(root_rotation.detach().double().numpy()).as_matrix()[:, :, 1]  # [T, 3] the rest's +y posed
+    return np.degrees(np.arcsin(np.clip(up @ towards_camera, -1.0, 1.0)))
+
+
 def initial_albedo(targets: Targets) -> torch.Tensor:
     """Raw albedo whose sigmoid is the mean target colour inside the mask, brightened for the shading."""
     inside = targets.masks > 0.5

@@ -21,7 +21,7 @@ from ponymitsuba.seeds import numbered_seed
 from ponymitsuba.train.fit import searches
 from ponymitsuba.train.fit.config import FitConfig
 from ponymitsuba.train.fit.context import FitContext, Targets, clip_targets
-from ponymitsuba.train.fit.model import ClipModel, depth_flipped_root, initial_albedo
+from ponymitsuba.train.fit.model import ClipModel, camera_elevation_deg, depth_flipped_root, initial_albedo, tilted_root
 from ponymitsuba.train.fit.objective import clip_loss, rgb_distance, score
 
 
@@ -99,6 +99,13 @@ class Optimiser:
             self.run(model, torch.optim.Adam([model.articulation], lr=cfg.lr * cfg.articulation_lr_scale), steps, self.ctx.fine, True, self.ctx.shade)
         finally:
             hook.remove()
+
+
+def heading_root(yaw: float, elevation_deg: float, world_to_camera: np.ndarray) -> torch.Tensor:
+    """Axis-angle root rotation [3] of a heading: `yaw` (radians) about the animal's up axis, then
+    turned about the camera's right axis (`tilted_root`) as if the camera looked down on it by
+    `elevation_deg`."""
+    return tilted_root(torch.tensor([[0.0, float(yaw), 0.0]]), elevation_deg, world_to_camera)[0]
 
 
 def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig, lr: float | None = None) -> list[dict]:
@@ -204,12 +211,12 @@ class _Run:
         return result
 
     def headings(self) -> list[tuple[float, int, ClipModel]]:
-        """Every initial yaw, fitted briefly (root pose, masks, coarse size); best first."""
+        """Every initial yaw (seen from `heading_elevation_deg` above), fitted briefly (root pose, masks,
+        coarse size); best first."""
         cfg, frames, headings = self.cfg, self.ctx.frames, []
         for h in range(cfg.hypotheses):
-            yaw = torch.zeros(frames, 3)
-            yaw[:, 1] = 2.0 * math.pi * h / cfg.hypotheses
-            model = self.new_model(yaw, torch.zeros(frames, 3))
+            root = heading_root(2.0 * math.pi * h / cfg.hypotheses, cfg.heading_elevation_deg, self.ctx.world_to_camera)
+            model = self.new_model(root.expand(frames, 3), torch.zeros(frames, 3))
             loss = self.steps.run(model, stage_params(model, False, False, cfg), cfg.hypothesis_steps, self.ctx.coarse, False, False)
             headings.append((loss, h, model))
             self.log["headings"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "loss": loss})
@@ -229,6 +236,8 @@ class _Run:
         for _, h, heading in headings[:keep]:
             for flipped in (False, True):
                 root = depth_flipped_root(heading.root_rotation, ctx.world_to_camera) if flipped else heading.root_rotation.detach()
+                if flipped and cfg.flipped_keeps_elevation:  # the twin seen from as far above as its heading, not below
+                    root = tilted_root(root, -2.0 * camera_elevation_deg(root, ctx.world_to_camera), ctx.world_to_camera)
                 motions = [(None, {"adopted": False})]
                 if cfg.pose_library:
                     start = self.new_model(root, heading.root_translation.detach())  # rest articulation: what a motion must beat
@@ -368,6 +377,7 @@ def fit_once(ctx: FitContext, bar) -> tuple[ClipModel, dict]:
         run.leg_sides(model, fine, moves)
     run.log.update(moves)  # the searches' choices of the finalist that was written
     run.log["finalist"] = chosen
+    run.log["camera_elevation_deg"] = [round(float(e), 2) for e in camera_elevation_deg(model.root_rotation, run.ctx.world_to_camera)]
     run.log["fine_scores"] = [entry[4].scores for entry in finished]  # per finalist (`fine_score_every`)
     return model, run.log
 
