@@ -50,16 +50,12 @@ class FitConfig:
     hypotheses: int = 8
     """Initial yaws tried, evenly spaced over 360 degrees."""
     heading_elevation_deg: float = 15.0
-    """How far above the animal the headings start the camera (degrees): each heading's root is
-    its yaw, then tilted about the camera's horizontal axis so that the camera looks down on the
-    back by this much (videos of animals are filmed from above or level, rarely from below). A
-    walk or trot seen level casts the same silhouette with its legs' sides exchanged; seen from
-    above, the far legs' hooves sit higher in the image than the near legs', which tells the sides
-    apart, but a fit started level stays near level (its depth-flipped twin starts as far below)."""
-    flipped_keeps_elevation: bool = False
-    """Turn each depth-flipped candidate (`candidates`) back up to its heading's elevation: the
-    other side's hypothesis seen from above like its heading, instead of the exact mirror of the
-    heading's silhouette, seen from as far below."""
+    """How far above the animal the headings start the camera (degrees): each heading's root is its
+    yaw, then turned about the camera's right axis so that the camera looks down on the back by this
+    much (animals are filmed from above or level, rarely from below); a depth-flipped candidate
+    starts as far below (the exact mirror of its heading's silhouette). Started level, the fits
+    stayed within a few degrees of level whatever the camera (a view from 40 degrees up fitted at
+    15) and the legs of the higher views took the wrong poses; 0: level, as before."""
     hypothesis_steps: int = 20
     """Root-only steps per heading."""
     candidates: int = 2

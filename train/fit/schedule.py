@@ -236,8 +236,6 @@ class _Run:
         for _, h, heading in headings[:keep]:
             for flipped in (False, True):
                 root = depth_flipped_root(heading.root_rotation, ctx.world_to_camera) if flipped else heading.root_rotation.detach()
-                if flipped and cfg.flipped_keeps_elevation:  # the twin seen from as far above as its heading, not below
-                    root = tilted_root(root, -2.0 * camera_elevation_deg(root, ctx.world_to_camera), ctx.world_to_camera)
                 motions = [(None, {"adopted": False})]
                 if cfg.pose_library:
                     start = self.new_model(root, heading.root_translation.detach())  # rest articulation: what a motion must beat
