@@ -246,7 +246,7 @@ def test_a_heading_root_is_its_yaw_seen_from_its_elevation_and_its_depth_twin_fr
     for yaw in (0.0, 1.0, 4.0):  # the yaw's pose, then turned about the camera's right axis (world x) alone
         tilt = Rotation.from_rotvec(heading_root(yaw, elevation, level).numpy()) * Rotation.from_rotvec([0.0, yaw, 0.0]).inv()
         assert tilt.as_rotvec() == pytest.approx([math.radians(elevation), 0.0, 0.0], abs=1e-6)
-    assert torch.allclose(heading_root(1.0, 0.0, level), torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
+    assert all(torch.equal(heading_root(yaw, 0.0, level), torch.tensor([0.0, yaw, 0.0])) for yaw in (1.0, 4.0))  # the parameters before, past pi too
 
 
 def test_mirrored_legs_pose_the_mirror_image():

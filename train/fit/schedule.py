@@ -104,8 +104,10 @@ class Optimiser:
 def heading_root(yaw: float, elevation_deg: float, world_to_camera: np.ndarray) -> torch.Tensor:
     """Axis-angle root rotation [3] of a heading: `yaw` (radians) about the animal's up axis, then
     turned about the camera's right axis (`tilted_root`) as if the camera looked down on it by
-    `elevation_deg`."""
-    return tilted_root(torch.tensor([[0.0, float(yaw), 0.0]]), elevation_deg, world_to_camera)[0]
+    `elevation_deg`. At 0 the plain yaw vector, as before the elevation (an axis-angle past pi is
+    the same rotation, but Adam steps it differently)."""
+    yaw_only = torch.tensor([0.0, float(yaw), 0.0])
+    return yaw_only if float(elevation_deg) == 0.0 else tilted_root(yaw_only[None], elevation_deg, world_to_camera)[0]
 
 
 def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig, lr: float | None = None) -> list[dict]:
