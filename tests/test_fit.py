@@ -227,6 +227,7 @@ def test_a_heading_root_is_its_yaw_seen_from_its_elevation_and_its_depth_twin_fr
     import torch
     from scipy.spatial.transform import Rotation
 
+    from ponymitsuba.model.heads import viewpoint_rotation
     from ponymitsuba.train.fit.context import _default_world_to_camera
     from ponymitsuba.train.fit.model import camera_elevation_deg, depth_flipped_root
     from ponymitsuba.train.fit.schedule import heading_root
@@ -246,6 +247,8 @@ def test_a_heading_root_is_its_yaw_seen_from_its_elevation_and_its_depth_twin_fr
     for yaw in (0.0, 1.0, 4.0):  # the yaw's pose, then turned about the camera's right axis (world x) alone
         tilt = Rotation.from_rotvec(heading_root(yaw, elevation, level).numpy()) * Rotation.from_rotvec([0.0, yaw, 0.0]).inv()
         assert tilt.as_rotvec() == pytest.approx([math.radians(elevation), 0.0, 0.0], abs=1e-6)
+        stage1 = viewpoint_rotation(torch.tensor(-yaw, dtype=torch.float64), torch.tensor(math.radians(elevation), dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64))
+        assert Rotation.from_rotvec(heading_root(yaw, elevation, level).numpy()).as_matrix() == pytest.approx(stage1.numpy(), abs=1e-6)  # stage 1's viewpoint
     assert all(torch.equal(heading_root(yaw, 0.0, level), torch.tensor([0.0, yaw, 0.0])) for yaw in (1.0, 4.0))  # the parameters before, past pi too
 
 

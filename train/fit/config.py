@@ -52,7 +52,8 @@ class FitConfig:
     heading_elevation_deg: float = 15.0
     """How far above the animal the headings start the camera (degrees): each heading's root is its
     yaw, then turned about the camera's right axis so that the camera looks down on the back by this
-    much (animals are filmed from above or level, rarely from below); a depth-flipped candidate
+    much (animals are filmed from above or level, rarely from below; stage 1's viewpoint head centres
+    its elevation at the same 15, `ViewpointConfig.elevation_centre_deg`); a depth-flipped candidate
     starts as far below (the exact mirror of its heading's silhouette). Started level, the fits
     stayed within a few degrees of level whatever the camera (a view from 40 degrees up fitted at
     15) and the legs of the higher views took the wrong poses; 0: level, as before."""

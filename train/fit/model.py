@@ -142,19 +142,6 @@ def depth_flipped_root(root_rotation: torch.Tensor, world_to_camera: np.ndarray)
     return torch.tensor(Rotation.from_matrix(flipped).as_rotvec(), dtype=root_rotation.dtype)
 
 
-def tilted_root(root_rotation: torch.Tensor, degrees, world_to_camera: np.ndarray) -> torch.Tensor:
-    """Axis-angle root rotations [T, 3] turned by `degrees` (a number or [T]) about the camera's right
-    axis, the animal's up towards the camera: for a pose without roll, its `camera_elevation_deg`
-    rises by as much."""
-    from scipy.spatial.transform import Rotation
-
-    right = np.asarray(world_to_camera, dtype=np.float64)[0, :3]  # the camera's x axis, in world space
-    angles = np.broadcast_to(np.radians(np.asarray(degrees, dtype=np.float64)), (root_rotation.shape[0],))
-    tilt = Rotation.from_rotvec(angles[:, None] * right / np.linalg.norm(right))
-    turned = tilt * Rotation.from_rotvec(root_rotation.detach().double().numpy())
-    return torch.tensor(turned.as_rotvec(), dtype=root_rotation.dtype)
-
-
 def camera_elevation_deg(root_rotation: torch.Tensor, world_to_camera: np.ndarray) -> np.ndarray:
     """Per frame [T], how far above the animal the camera looks down on it (degrees; negative: from
     below): the angle between the posed animal's up axis and the camera's image plane, signed

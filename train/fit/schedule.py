@@ -21,7 +21,7 @@ from ponymitsuba.seeds import numbered_seed
 from ponymitsuba.train.fit import searches
 from ponymitsuba.train.fit.config import FitConfig
 from ponymitsuba.train.fit.context import FitContext, Targets, clip_targets
-from ponymitsuba.train.fit.model import ClipModel, camera_elevation_deg, depth_flipped_root, initial_albedo, tilted_root
+from ponymitsuba.train.fit.model import ClipModel, camera_elevation_deg, depth_flipped_root, initial_albedo
 from ponymitsuba.train.fit.objective import clip_loss, rgb_distance, score
 
 
@@ -103,11 +103,18 @@ class Optimiser:
 
 def heading_root(yaw: float, elevation_deg: float, world_to_camera: np.ndarray) -> torch.Tensor:
     """Axis-angle root rotation [3] of a heading: `yaw` (radians) about the animal's up axis, then
-    turned about the camera's right axis (`tilted_root`) as if the camera looked down on it by
-    `elevation_deg`. At 0 the plain yaw vector, as before the elevation (an axis-angle past pi is
-    the same rotation, but Adam steps it differently)."""
+    turned about the camera's right axis, the animal's up towards the camera, as if the camera looked
+    down on it by `elevation_deg` (for the fit's level camera, stage 1's `viewpoint_rotation` at
+    azimuth -yaw). At 0 the plain yaw vector, as before the elevation (an axis-angle past pi is the
+    same rotation, but Adam steps it differently)."""
+    from scipy.spatial.transform import Rotation
+
     yaw_only = torch.tensor([0.0, float(yaw), 0.0])
-    return yaw_only if float(elevation_deg) == 0.0 else tilted_root(yaw_only[None], elevation_deg, world_to_camera)[0]
+    if float(elevation_deg) == 0.0:
+        return yaw_only
+    right = np.asarray(world_to_camera, dtype=np.float64)[0, :3]  # the camera's x axis, in world space
+    tilt = Rotation.from_rotvec(right / np.linalg.norm(right) * math.radians(float(elevation_deg)))
+    return torch.tensor((tilt * Rotation.from_rotvec(yaw_only.double().numpy())).as_rotvec(), dtype=torch.float32)
 
 
 def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig, lr: float | None = None) -> list[dict]:
