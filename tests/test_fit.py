@@ -128,6 +128,27 @@ def test_the_fine_race_finishes_only_the_finalist_with_the_lowest_loss_after_it(
     assert sum(r[0] for r in runs) == run_length(cfg)
 
 
+def test_the_candidates_brief_fits_step_the_bones_at_their_own_rate(fitted, tmp_path, monkeypatch):
+    """`candidate_articulation_lr_scale`: the candidates' articulated steps take the articulation's Adam group
+    at `lr` times it, the coarse stage's at `lr` times `articulation_lr_scale`; None: both the latter."""
+    from ponymitsuba.train.fit import Optimiser
+
+    root, mesh, _ = fitted
+    rates, run = [], Optimiser.run
+
+    def recording(self, model, params, steps, targets, articulate, *args, **kwargs):
+        if articulate and isinstance(params, list):  # a new Adam of an articulated stage: its articulation group's rate
+            rates.append(next(g["lr"] for g in params if any(p is model.articulation for p in g["params"])))
+        return run(self, model, params, steps, targets, articulate, *args, **kwargs)
+
+    monkeypatch.setattr(Optimiser, "run", recording)
+    for scale, candidate_rate in ((3.0, 0.03 * 3.0), (None, 0.03 * 10.0)):
+        rates.clear()
+        fit_clip(root / "clip", mesh, tmp_path / f"rate{scale}", _tiny_schedule(candidate_articulation_lr_scale=scale), show_progress=False)
+        assert rates[:2] == pytest.approx([candidate_rate] * 2)  # the best heading as seen and depth-flipped
+        assert rates[2:] == pytest.approx([0.03 * 10.0] * (len(rates) - 2)) and len(rates) > 2  # the finalists' coarse halves
+
+
 def test_a_deterministic_fit_is_bit_identical_to_the_next_run_of_its_seed(fitted, tmp_path):
     """`deterministic`: two fits of one seed write the same poses and losses to the last bit (with
     drjit's threads a step's atomic sums part them from the second step on, in the 7th digit),
@@ -211,7 +232,7 @@ def test_restarts_write_the_run_with_the_lowest_loss(fitted, tmp_path, monkeypat
     assert written["config"]["seed"] == 5 and written["config"]["restarts"] == 3  # the user's config
     np.testing.assert_allclose([f["root_pose"]["axis_angle"] for f in written["frames"]], runs[chosen][1].numpy(), atol=1e-6)
     for bad in ({"restarts": 0}, {"library_motions": 0}, {"propagate_reach": -1}, {"library_phases": 1}, {"library_max_step": 0.6},
-                {"heading_elevation_deg": 91.0}):
+                {"heading_elevation_deg": 91.0}, {"articulation_lr_scale": 0.0}, {"candidate_articulation_lr_scale": float("nan")}):
         with pytest.raises(InputError, match=next(iter(bad))):
             fit_clip(root / "clip", mesh, tmp_path / "bad", FitConfig(**bad), show_progress=False)
 
@@ -660,6 +681,45 @@ def test_with_a_tail_strand_the_tail_search_keeps_the_attachment_and_finds_the_f
     torch.testing.assert_close(model.rig.base_joints[joint], pivot)
     flexion = np.degrees(model.to_angles(model.articulation.detach())[:, TAIL_BONE].numpy())
     np.testing.assert_allclose(flexion[:, 0], 35.0, atol=0.5, err_msg=str(flexion))
+
+
+def test_the_tail_search_straightens_a_strand_curled_into_the_body():
+    """The target's strand tail flexed 35 degrees, its bend turned 20 to the side; the fit's bend right in
+    frame 1 and curled 85 degrees in frame 0: `tail_straight_search` puts frame 0's strand straight (closer
+    than the curl at any pivot angle) and keeps frame 1's bend; off, frame 0's curl stays, and its loss."""
+    import math
+    from dataclasses import replace
+
+    import torch
+
+    from ponymitsuba.rig.tail import TailStrand
+    from ponymitsuba.train.fit import TAIL_BONE, ClipModel, search_tail_root
+
+    resolution, frames = 96, 2
+    ctx, plain = _side_view(FitConfig(rgb_weight=0.0, split_tail_search=True, strand_tail_side=False), resolution, frames)
+    joint = int(ctx.instance.skeleton.bones[TAIL_BONE][0])
+    owned = plain.weights(ctx.rest)[:, TAIL_BONE] > 0.2
+    attachment = plain.rig.base_joints[joint].numpy().copy()
+    indices = np.flatnonzero(owned.numpy())
+    reach = np.linalg.norm(ctx.rest.detach().numpy()[indices] - attachment, axis=1)
+    strand = TailStrand(indices, attachment, along=reach / reach.max())  # straight from the pivot: distance is the way along
+    found, bends = {}, {}
+    for straighten in (False, True):
+        model = ClipModel(ctx.instance, frames, refine=False, proportions=False, max_angle_deg=ctx.cfg.max_angle_deg, tail_strand=strand,
+                          tail_bend_deg=90.0)
+        with torch.no_grad():
+            model.root_rotation.copy_(plain.root_rotation)
+            truth = model.to_angles(model.articulation.detach()).clone()
+            truth[:, TAIL_BONE, 0] = math.radians(35.0)
+            model.tail_bend_raw[:, 1] = math.atanh(20.0 / 90.0)
+            targets = _mask_targets(_target_alpha(ctx, model, truth, resolution))
+            model.tail_bend_raw[0] = torch.tensor([math.atanh(-85.0 / 90.0), 0.0])
+        found[straighten] = search_tail_root(replace(ctx, cfg=replace(ctx.cfg, tail_straight_search=straighten)), model, targets, seed=3)
+        bends[straighten] = np.degrees(model.tail_bend_angles().detach().numpy())
+    assert found[True]["straightened"] == 1 and found[False]["straightened"] == 0, found
+    np.testing.assert_allclose(bends[True], [[0.0, 0.0], [0.0, 20.0]], atol=1e-4)
+    np.testing.assert_allclose(bends[False], [[-85.0, 0.0], [0.0, 20.0]], atol=1e-4)
+    assert found[True]["loss"] < found[False]["loss"] < found[False]["kept_loss"], found
 
 
 def test_strand_tail_side_searches_the_tail_side_with_its_flexion():

@@ -63,6 +63,10 @@ class FitConfig:
     """Best headings kept; each is tried with its depth-flipped twin (0: keep the best heading only)."""
     candidate_steps: int = 40
     """Articulated steps per candidate."""
+    candidate_articulation_lr_scale: float | None = None
+    """`articulation_lr_scale` of the candidates' brief fits alone (None: the same as the rest of the
+    fit). A candidate starts from a gait library motion; at the full factor its 40 steps can swing the
+    legs out of a motion that was already in the right phase before the coarse stage ranks it."""
     coarse_steps: int = 80
     """Adam steps of the coarse stage."""
     coarse_candidates: int = 3
@@ -180,6 +184,11 @@ class FitConfig:
     degrees, fitted with the articulation (under its smoothness and regulariser) and written into the meshes.
     A strand bound to the tail bone alone keeps the rest mesh's tail shape, and a gallop's streaming tail
     hooks down at its tip in some frames (docs/experiments/2026-12-24-fit-smoothness-tail-bend.md). 0: a rigid strand."""
+    tail_straight_search: bool = False
+    """With a tail bend (`tail_bend_deg` > 0), the tail-pivot search scores its grid twice, with the bend as
+    fitted and with the strand straight, and takes per frame the better one (metrics.json's
+    `search.tail_root[].straightened` counts the frames straightened): a bend curled into the body
+    hides the strand from every pivot angle, and Adam cannot find a hidden tail's edge to pull on."""
     tail_bend_multiplier: float = 1.0
     """Factor of the bend's raw values before their tanh (angle = `tail_bend_deg` tanh(factor raw)). The bend is
     in the articulation's Adam group, whose rate (`articulation_lr_scale`) makes up for the bones' constraint
@@ -333,6 +342,10 @@ class FitConfig:
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
         if not (self.tail_bend_multiplier > 0 and math.isfinite(self.tail_bend_multiplier)):
             raise InputError(f"fit: tail_bend_multiplier must be positive, got {self.tail_bend_multiplier}")
+        for name in ("articulation_lr_scale", "candidate_articulation_lr_scale"):
+            value = getattr(self, name)
+            if value is not None and not (value > 0 and math.isfinite(value)):
+                raise InputError(f"fit: {name} must be positive, got {value}")
         if not (-90.0 <= self.heading_elevation_deg <= 90.0):
             raise InputError(f"fit: heading_elevation_deg must be in [-90, 90] (0: a level camera), got {self.heading_elevation_deg}")
         if not (0.0 <= self.tail_bend_deg <= 180.0):

@@ -117,13 +117,16 @@ def heading_root(yaw: float, elevation_deg: float, world_to_camera: np.ndarray) 
     return torch.tensor((tilt * Rotation.from_rotvec(yaw_only.double().numpy())).as_rotvec(), dtype=torch.float32)
 
 
-def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig, lr: float | None = None) -> list[dict]:
-    """Adam parameter groups of a stage, at learning rate `lr` (default `cfg.lr`)."""
+def stage_params(model: ClipModel, articulate: bool, shade: bool, cfg: FitConfig, lr: float | None = None,
+                 articulation_lr_scale: float | None = None) -> list[dict]:
+    """Adam parameter groups of a stage, at learning rate `lr` (default `cfg.lr`), the articulation's
+    times `articulation_lr_scale` (default `cfg.articulation_lr_scale`)."""
     lr = cfg.lr if lr is None else float(lr)
+    scale = cfg.articulation_lr_scale if articulation_lr_scale is None else float(articulation_lr_scale)
     groups = [{"params": [model.root_rotation, model.root_translation]}]
     if articulate:
         articulation = [model.articulation] + ([model.tail_bend_raw] if model.tail_bend_raw is not None else [])
-        groups.append({"params": articulation, "lr": lr * cfg.articulation_lr_scale})
+        groups.append({"params": articulation, "lr": lr * scale})
         groups.append({"params": [p for p in (model.log_scale, *model.rig.parameters()) if p.requires_grad]})
     if shade:
         groups.append({"params": [model.light_direction, model.light_raw, model.albedo_raw]
@@ -256,7 +259,8 @@ class _Run:
                         with torch.no_grad():
                             candidate.articulation.copy_(motion)
                     self.log["library_poses"].append(info)
-                    loss = self.steps.run(candidate, stage_params(candidate, True, shade, cfg), cfg.candidate_steps, ctx.coarse, True, shade)
+                    params = stage_params(candidate, True, shade, cfg, articulation_lr_scale=cfg.candidate_articulation_lr_scale)
+                    loss = self.steps.run(candidate, params, cfg.candidate_steps, ctx.coarse, True, shade)
                     self.clock.lap("candidates")
                     self.log["candidates"].append({"yaw_deg": 360.0 * h / cfg.hypotheses, "depth_flipped": flipped, "motion": len(self.log["library_poses"]) - 1, "loss": loss})
                     tried.append((loss, len(tried), candidate))

@@ -329,13 +329,26 @@ def search_tail_root(ctx: FitContext, model: ClipModel, targets: Targets, seed: 
         # elsewhere turns the strand about a point off its root. Only the angles are searched there;
         # the candidates' first row is the current pose, so its cost is the one kept.
         all_costs = frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP)  # [1 + C, T]
+        kept = float(all_costs[0].sum())
+        bend = None if model.tail_bend_raw is None or not ctx.cfg.tail_straight_search else model.tail_bend_raw.detach().clone()
+        if bend is not None:
+            # A bend curled into the body hides the strand from every pivot angle (near60 seed 1 ended
+            # at +-90 degrees, the tail lost): the same grid with the strand straight competes per frame.
+            model.tail_bend_raw.zero_()
+            all_costs = torch.cat([all_costs, frame_costs(ctx, model, targets, seed, candidates, spp=_SEARCH_SPP)])  # [2 (1 + C), T]
+            model.tail_bend_raw.copy_(bend)
         costs, choice = all_costs.min(0)
-        kept, best = float(all_costs[0].sum()), float(costs.sum())
+        best = float(costs.sum())
         moved = best < kept
+        straightened = 0
         if moved:
-            model.articulation.copy_(candidates[choice, torch.arange(frames)])
+            straight = choice >= len(candidates)
+            model.articulation.copy_(candidates[choice % len(candidates), torch.arange(frames)])
+            if bend is not None:
+                model.tail_bend_raw[straight] = 0.0
+            straightened = int(straight.sum())
         return {"offset": None, "loss": best / frames, "kept_loss": kept / frames,
-                "hanging_tail": hanging, "strand": True, "angles_moved": moved}
+                "hanging_tail": hanging, "strand": True, "angles_moved": moved, "straightened": straightened}
     kept = float(frame_costs(ctx, model, targets, seed, current[None], spp=_SEARCH_SPP).sum())
     at_heuristic = torch.allclose(base[joint], heuristic, atol=1e-6)
     best = (math.inf if hanging and at_heuristic else kept, None, None)
