@@ -20,9 +20,7 @@ Schedule, and why:
    with the legs' sides swapped, so the masks alone can barely tell them
    apart), each started from its `library_motions` best-matching gait library
    motions. Each gets a short articulated fit with shading (perspective,
-   occlusion order and shading separate the twins), its bones stepped at
-   `candidate_articulation_lr_scale` so that a library motion already in
-   phase is not swung out of it before the candidates are ranked;
+   occlusion order and shading separate the twins);
 3. the `coarse_candidates` lowest-loss candidates' coarse fits (with the discrete moves
    halfway and at the end: tail pivot (halfway; both times for a tail strand with
    `strand_tail_side`), bone grid search, leg exchange, propagation of parts between frames;
