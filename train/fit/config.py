@@ -337,15 +337,11 @@ class FitConfig:
                      "fine_race_steps", "fine_score_every"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
-        for name in ("lr", "fine_lr"):
+        positive = ("lr", "fine_lr", "tail_bend_multiplier", "articulation_lr_scale") + (() if self.candidate_articulation_lr_scale is None
+                                                                                         else ("candidate_articulation_lr_scale",))
+        for name in positive:
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
-        if not (self.tail_bend_multiplier > 0 and math.isfinite(self.tail_bend_multiplier)):
-            raise InputError(f"fit: tail_bend_multiplier must be positive, got {self.tail_bend_multiplier}")
-        for name in ("articulation_lr_scale", "candidate_articulation_lr_scale"):
-            value = getattr(self, name)
-            if value is not None and not (value > 0 and math.isfinite(value)):
-                raise InputError(f"fit: {name} must be positive, got {value}")
         if not (-90.0 <= self.heading_elevation_deg <= 90.0):
             raise InputError(f"fit: heading_elevation_deg must be in [-90, 90] (0: a level camera), got {self.heading_elevation_deg}")
         if not (0.0 <= self.tail_bend_deg <= 180.0):
