@@ -1291,6 +1291,45 @@ def test_the_calibrated_rgb_weight_drives_every_loss_after_the_candidates(fitted
     assert [w for _, w in weights[-2:]] == [1.0, 1.0]
 
 
+def test_the_camera_floor_prices_a_camera_below_the_floor_by_its_squared_shortfall():
+    """`objective.camera_floor_term`: a heading seen from 12 degrees below costs (12 + floor) degrees squared
+    in radians, one seen from above the floor nothing; its gradient in the root rotation matches central
+    finite differences and raises the camera; a negative weight or a floor past 90 degrees is refused."""
+    import math
+    from types import SimpleNamespace
+
+    import torch
+
+    from ponymitsuba.train.fit.context import _default_world_to_camera
+    from ponymitsuba.train.fit.objective import camera_floor_term
+    from ponymitsuba.train.fit.schedule import heading_root
+
+    camera = _default_world_to_camera()
+    root = torch.stack([heading_root(1.0, elevation, camera) for elevation in (-12.0, 5.0, 30.0)]).double()
+    for floor in (0.0, 10.0):
+        ctx = SimpleNamespace(cfg=FitConfig(camera_floor_deg=floor, camera_floor_weight=1.0), world_to_camera=camera)
+        model = SimpleNamespace(root_rotation=root.clone().requires_grad_(True))
+        term = camera_floor_term(ctx, model)
+        expected = [math.radians(max(floor - e, 0.0)) ** 2 for e in (-12.0, 5.0, 30.0)]
+        assert term.detach().numpy() == pytest.approx(expected, abs=1e-7)  # heading_root is float32
+        term.sum().backward()
+        gradient = model.root_rotation.grad.clone()
+        numeric = torch.zeros_like(root)
+        for index in np.ndindex(*root.shape):
+            step = torch.zeros_like(root)
+            step[index] = 1e-6
+            plus = camera_floor_term(ctx, SimpleNamespace(root_rotation=root + step)).sum()
+            minus = camera_floor_term(ctx, SimpleNamespace(root_rotation=root - step)).sum()
+            numeric[index] = (plus - minus) / 2e-6
+        np.testing.assert_allclose(gradient.numpy(), numeric.numpy(), atol=1e-7)
+        assert gradient[0].abs().sum() > 0 and gradient[2].abs().sum() == 0
+        raised = camera_floor_term(ctx, SimpleNamespace(root_rotation=root - 1e-2 * gradient))
+        assert float(raised[0]) < float(term[0])  # a step down the gradient lifts the camera
+    for bad in ({"camera_floor_weight": -1.0}, {"camera_floor_deg": 91.0}, {"camera_floor_weight": float("nan")}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            FitConfig(**bad).validate()
+
+
 @pytest.mark.parametrize("settings, message", [({"search_rgb_weight": float("nan")}, "search_rgb_weight"), ({"search_rgb_weight": -1.0}, "search_rgb_weight"),
                                                ({"rgb_weight": 0.0, "search_rgb_weight": 3.0}, "needs rgb_weight"), ({"rgb_weight": float("inf")}, "rgb_weight")])
 def test_bad_rgb_weights_are_refused(settings, message):

@@ -57,6 +57,15 @@ class FitConfig:
     starts as far below (the exact mirror of its heading's silhouette). Started level, the fits
     stayed within a few degrees of level whatever the camera (a view from 40 degrees up fitted at
     15) and the legs of the higher views took the wrong poses; 0: level, as before."""
+    camera_floor_weight: float = 0.0
+    """Weight of the prior against a camera below the animal (`objective.camera_floor_term`): per frame,
+    the squared amount (radians) by which the camera's elevation over the posed animal falls under
+    `camera_floor_deg`, in every loss the fit scores by. A depth-flipped pose casts nearly the same
+    silhouette seen from below, with the legs' sides exchanged; animals are filmed from above or level.
+    0: off."""
+    camera_floor_deg: float = 0.0
+    """The lowest camera elevation (degrees; negative: from below) that `camera_floor_weight` leaves
+    free."""
     hypothesis_steps: int = 20
     """Root-only steps per heading."""
     candidates: int = 2
@@ -334,7 +343,7 @@ class FitConfig:
             if int(getattr(self, name)) < 1:
                 raise InputError(f"fit: {name} must be >= 1, got {getattr(self, name)}")
         for name in ("hypothesis_steps", "candidates", "candidate_steps", "coarse_steps", "fine_steps", "polish_steps", "coarse_candidates", "finalist_reruns", "propagate_reach",
-                     "fine_race_steps", "fine_score_every"):
+                     "fine_race_steps", "fine_score_every", "depth_twin_steps", "leg_side_steps"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
         positive = ("lr", "fine_lr", "tail_bend_multiplier", "articulation_lr_scale") + (() if self.candidate_articulation_lr_scale is None
@@ -342,33 +351,22 @@ class FitConfig:
         for name in positive:
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise InputError(f"fit: {name} must be positive, got {getattr(self, name)}")
+        for name in ("smooth_weight", "rgb_weight", "rgb_max_weight", "tip_weight", "leg_side_significance", "leg_side_switch_cost", "camera_floor_weight"):
+            if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
+                raise InputError(f"fit: {name} must be >= 0, got {getattr(self, name)}")
         if not (-90.0 <= self.heading_elevation_deg <= 90.0):
             raise InputError(f"fit: heading_elevation_deg must be in [-90, 90] (0: a level camera), got {self.heading_elevation_deg}")
+        if not (-90.0 <= self.camera_floor_deg <= 90.0):
+            raise InputError(f"fit: camera_floor_deg must be in [-90, 90], got {self.camera_floor_deg}")
         if not (0.0 <= self.tail_bend_deg <= 180.0):
             raise InputError(f"fit: tail_bend_deg must be in [0, 180] (0: a rigid tail strand), got {self.tail_bend_deg}")
-        if not (self.smooth_weight >= 0 and math.isfinite(self.smooth_weight)):
-            raise InputError(f"fit: smooth_weight must be >= 0, got {self.smooth_weight}")
-        if not (self.rgb_weight >= 0 and math.isfinite(self.rgb_weight)):
-            raise InputError(f"fit: rgb_weight must be >= 0, got {self.rgb_weight}")
         if self.rgb_level is not None and not (self.rgb_level > 0 and math.isfinite(self.rgb_level)):
             raise InputError(f"fit: rgb_level must be None or positive, got {self.rgb_level}")
-        if not (self.rgb_max_weight >= 0 and math.isfinite(self.rgb_max_weight)):
-            raise InputError(f"fit: rgb_max_weight must be >= 0, got {self.rgb_max_weight}")
         if self.search_rgb_weight is not None:
             if not (self.search_rgb_weight >= 0 and math.isfinite(self.search_rgb_weight)):
                 raise InputError(f"fit: search_rgb_weight must be None or >= 0, got {self.search_rgb_weight}")
             if self.rgb_weight == 0 and self.search_rgb_weight > 0:
                 raise InputError("fit: search_rgb_weight > 0 needs rgb_weight > 0 (without an RGB loss no light or albedo is fitted)")
-        if not (self.tip_weight >= 0 and math.isfinite(self.tip_weight)):
-            raise InputError(f"fit: tip_weight must be >= 0, got {self.tip_weight}")
-        if not (self.leg_side_significance >= 0 and math.isfinite(self.leg_side_significance)):
-            raise InputError(f"fit: leg_side_significance must be >= 0, got {self.leg_side_significance}")
-        if int(self.depth_twin_steps) < 0:
-            raise InputError(f"fit: depth_twin_steps must be >= 0, got {self.depth_twin_steps}")
-        if int(self.leg_side_steps) < 0:
-            raise InputError(f"fit: leg_side_steps must be >= 0, got {self.leg_side_steps}")
-        if not (self.leg_side_switch_cost >= 0 and math.isfinite(self.leg_side_switch_cost)):
-            raise InputError(f"fit: leg_side_switch_cost must be >= 0, got {self.leg_side_switch_cost}")
         from ponymitsuba.losses import IMAGE_LOSS_KINDS
 
         if self.leg_side_kind not in IMAGE_LOSS_KINDS + LEG_SIDE_COST:

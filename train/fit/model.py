@@ -142,16 +142,22 @@ def depth_flipped_root(root_rotation: torch.Tensor, world_to_camera: np.ndarray)
     return torch.tensor(Rotation.from_matrix(flipped).as_rotvec(), dtype=root_rotation.dtype)
 
 
+def camera_elevation_sine(root_rotation: torch.Tensor, world_to_camera: np.ndarray) -> torch.Tensor:
+    """Per frame [T], the sine of how far above the animal the camera looks down on it (negative: from
+    below), differentiable in `root_rotation` [T, 3]: the posed animal's up axis (the rest's +y) dotted
+    with the direction towards the camera."""
+    from ponymitsuba.rig.rotations import axis_angle_to_matrix
+
+    towards_camera = -torch.as_tensor(np.asarray(world_to_camera, dtype=np.float64)[2, :3], dtype=root_rotation.dtype)  # minus the camera's z (viewing) axis, in world space
+    return axis_angle_to_matrix(root_rotation)[..., :, 1] @ towards_camera
+
+
 def camera_elevation_deg(root_rotation: torch.Tensor, world_to_camera: np.ndarray) -> np.ndarray:
     """Per frame [T], how far above the animal the camera looks down on it (degrees; negative: from
-    below): the angle between the posed animal's up axis and the camera's image plane, signed
-    positive where the up axis leans towards the camera. `schedule.heading_root` starts it at
+    below; `camera_elevation_sine`). `schedule.heading_root` starts it at
     `FitConfig.heading_elevation_deg`; `depth_flipped_root` negates it."""
-    from scipy.spatial.transform import Rotation
-
-    towards_camera = -np.asarray(world_to_camera, dtype=np.float64)[2, :3]  # minus the camera's z (viewing) axis, in world space
-    up = Rotation.from_rotvec(root_rotation.detach().double().numpy()).as_matrix()[:, :, 1]  # [T, 3] the rest's +y posed
-    return np.degrees(np.arcsin(np.clip(up @ towards_camera, -1.0, 1.0)))
+    sine = camera_elevation_sine(root_rotation.detach().double(), world_to_camera)
+    return np.degrees(np.arcsin(np.clip(sine.numpy(), -1.0, 1.0)))
 
 
 def initial_albedo(targets: Targets) -> torch.Tensor:

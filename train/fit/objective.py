@@ -4,12 +4,14 @@ overlap, temporal smoothness of the root pose and the articulation, and the regu
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ponymitsuba import losses
 from ponymitsuba.train.fit.config import FitConfig
 from ponymitsuba.train.fit.context import FitContext, Targets
-from ponymitsuba.train.fit.model import ClipModel
+from ponymitsuba.train.fit.model import ClipModel, camera_elevation_sine
 
 
 def render_clip(ctx: FitContext, model: ClipModel, vertices: torch.Tensor, resolution: int, shade: bool, seed: int, spp: int = 4,
@@ -64,6 +66,13 @@ def tip_term(ctx: FitContext, vertices: torch.Tensor, targets: Targets) -> torch
     return losses.tip_matching(uv, targets.frame_tips(), size)
 
 
+def camera_floor_term(ctx: FitContext, model: ClipModel) -> torch.Tensor:
+    """[T] the squared shortfall (radians) of the camera's elevation over the posed animal under
+    `FitConfig.camera_floor_deg` (0 where the camera is at or above it)."""
+    elevation = torch.asin(camera_elevation_sine(model.root_rotation, ctx.world_to_camera).clamp(-1.0 + 1e-6, 1.0 - 1e-6))
+    return torch.relu(math.radians(ctx.cfg.camera_floor_deg) - elevation) ** 2
+
+
 def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: bool, shade: bool, seed: int,
               rgb_weight: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The loss of the whole clip (image terms, smoothness, regularisers of the stages that move
@@ -77,6 +86,9 @@ def clip_loss(ctx: FitContext, model: ClipModel, targets: Targets, articulate: b
     if cfg.tip_weight > 0:
         terms["tips"] = tip_term(ctx, vertices, targets)
         per_frame = per_frame + cfg.tip_weight * terms["tips"]
+    if cfg.camera_floor_weight > 0:
+        terms["camera_floor"] = camera_floor_term(ctx, model)
+        per_frame = per_frame + cfg.camera_floor_weight * terms["camera_floor"]
     loss = per_frame.mean()
     if frames > 1:
         loss = loss + cfg.smooth_weight * ((model.root_rotation[1:] - model.root_rotation[:-1]) ** 2).mean()
