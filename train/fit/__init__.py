@@ -6,7 +6,8 @@ albedo, the rig refinement (joint offsets, skinning temperature) and, for
 the built-in animal, its proportions (a scale per body axis). Losses (SPEC
 section 5): mask L2, the two-sided inverse distance transform, RGB L1 on the
 intersection of the eroded masks (Mitsuba's Lambertian shading), temporal
-smoothness of the root pose and of the articulation velocities, and the
+smoothness of the root pose and of the articulation velocities, a prior
+against a camera below the animal (`camera_floor_weight`), and the
 articulation / rig regularisers. It works in crop space: every crop is seen
 by the SPEC camera (fov 25, distance 10) as in the public code, and the crop
 box maps the result back to the full frame.

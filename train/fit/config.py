@@ -18,7 +18,7 @@ STRAND_MAX_ANGLE_DEG = 150.0
 """The tail bone's flexion range of a fit that binds a hanging tail's strand (`FitConfig.tail_max_angle_deg` None)."""
 BEHAVIOUR_BEFORE_THE_FIELD = {"fine_race_steps": 0, "leg_grid": "top_mid", "tip_weight": 0.0, "symmetric_rig": False, "rgb_level": None,
                               "strand_tail_side": False, "tail_strand": False, "tail_bend_deg": 0.0,
-                              "heading_elevation_deg": 0.0}
+                              "heading_elevation_deg": 0.0, "candidate_articulation_lr_scale": None, "camera_floor_weight": 0.0}
 """`FitConfig` fields whose default is not what the fit did before the field existed: the value that did."""
 
 
@@ -47,8 +47,9 @@ class FitConfig:
     search_faces=null`): the fit mesh.
     At 1,500 faces the built-in animal's thin tail loses its tip and the grid search poses the
     tail wrong; 2,500 keeps it (docs/experiments/2026-12-23-fit-search-faces-2500.md)."""
-    hypotheses: int = 8
-    """Initial yaws tried, evenly spaced over 360 degrees."""
+    hypotheses: int = 16
+    """Initial yaws tried, evenly spaced over 360 degrees. At 8 (45 degrees apart) a heading between
+    two of them reached its side only as a depth-flipped candidate, started below the animal."""
     heading_elevation_deg: float = 15.0
     """How far above the animal the headings start the camera (degrees): each heading's root is its
     yaw, then turned about the camera's right axis so that the camera looks down on the back by this
@@ -57,12 +58,13 @@ class FitConfig:
     starts as far below (the exact mirror of its heading's silhouette). Started level, the fits
     stayed within a few degrees of level whatever the camera (a view from 40 degrees up fitted at
     15) and the legs of the higher views took the wrong poses; 0: level, as before."""
-    camera_floor_weight: float = 0.0
+    camera_floor_weight: float = 2.0
     """Weight of the prior against a camera below the animal (`objective.camera_floor_term`): per frame,
     the squared amount (radians) by which the camera's elevation over the posed animal falls under
     `camera_floor_deg`, in every loss the fit scores by. A depth-flipped pose casts nearly the same
-    silhouette seen from below, with the legs' sides exchanged; animals are filmed from above or level.
-    0: off."""
+    silhouette seen from below, with the legs' sides exchanged, and its candidate can win the race
+    from 12 degrees below (animals are filmed from above or level); at 2, 12 degrees below costs 0.09,
+    about a third of a finalist's loss. 0: off."""
     camera_floor_deg: float = 0.0
     """The lowest camera elevation (degrees; negative: from below) that `camera_floor_weight` leaves
     free."""
@@ -72,10 +74,11 @@ class FitConfig:
     """Best headings kept; each is tried with its depth-flipped twin (0: keep the best heading only)."""
     candidate_steps: int = 40
     """Articulated steps per candidate."""
-    candidate_articulation_lr_scale: float | None = None
+    candidate_articulation_lr_scale: float | None = 3.0
     """`articulation_lr_scale` of the candidates' brief fits alone (None: the same as the rest of the
     fit). A candidate starts from a gait library motion; at the full factor its 40 steps can swing the
-    legs out of a motion that was already in the right phase before the coarse stage ranks it."""
+    legs out of a motion that was already in the right phase before the coarse stage ranks it. The
+    rest of the fit keeps the full factor: there a gentler step left a hanging tail in the rump."""
     coarse_steps: int = 80
     """Adam steps of the coarse stage."""
     coarse_candidates: int = 3
