@@ -1,6 +1,7 @@
 """The fit's objective: renders of the clip model and their losses (SPEC section 5, through
 `ponymitsuba.losses`): mask L2, the two-sided distance transform, the RGB term on the solid
-overlap, temporal smoothness of the root pose and the articulation, and the regularisers."""
+overlap, temporal smoothness of the root pose and the articulation, the camera floor (a camera
+below the animal priced) and the regularisers."""
 
 from __future__ import annotations
 
