@@ -249,11 +249,11 @@ def test_a_heading_root_is_its_yaw_seen_from_its_elevation_and_its_depth_twin_fr
     from scipy.spatial.transform import Rotation
 
     from ponymitsuba.model.heads import viewpoint_rotation
-    from ponymitsuba.train.fit.context import _default_world_to_camera
+    from ponymitsuba.scenes.camera import Camera
     from ponymitsuba.train.fit.model import camera_elevation_deg, depth_flipped_root
     from ponymitsuba.train.fit.schedule import heading_root
 
-    level = _default_world_to_camera()
+    level = Camera().world_to_camera  # the fit's default camera
     def turned(degrees: list[float]):
         camera = level.copy()
         pitch, yaw = (Rotation.from_euler(axis, angle, degrees=True).as_matrix() for axis, angle in zip("xy", degrees))
@@ -1300,11 +1300,11 @@ def test_the_camera_floor_prices_a_camera_below_the_floor_by_its_squared_shortfa
 
     import torch
 
-    from ponymitsuba.train.fit.context import _default_world_to_camera
+    from ponymitsuba.scenes.camera import Camera
     from ponymitsuba.train.fit.objective import camera_floor_term
     from ponymitsuba.train.fit.schedule import heading_root
 
-    camera = _default_world_to_camera()
+    camera = Camera().world_to_camera  # the fit's default camera
     root = torch.stack([heading_root(1.0, elevation, camera) for elevation in (-12.0, 5.0, 30.0)]).double()
     for floor in (0.0, 10.0):
         ctx = SimpleNamespace(cfg=FitConfig(camera_floor_deg=floor, camera_floor_weight=1.0), world_to_camera=camera)
